@@ -1,0 +1,329 @@
+"""C5-C6 parameter sets: TOML files with units in the keys -> frozen SI dataclasses.
+
+A parameter set is data (``vertebra_model/params/<name>.toml``); every number
+there cites its thesis table. Loading validates against a schema: an unknown or
+misspelled key, a missing or wrong unit, a non-finite number raise
+:class:`~spinehil.errors.ParameterError` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from spinehil.errors import ParameterError
+from spinehil.units import split_key, to_si
+
+PARAMS_DIR = Path(__file__).parent / "params"
+DEFAULT_SET = "de_jager_1996"
+LIGAMENT_NAMES = ("ALL", "PLL", "FL", "ISL", "CL_left", "CL_right")
+SIDES = ("left", "right")
+
+# Schema: section -> key -> dimension. None: dimensionless number (no unit
+# allowed); ("vec", dim): 3-vector; tuple of str: one of these strings; str type.
+_LIGAMENT = {
+    "eps_A_rel": None, "F_A_rel": None, "eps_B_rel": None, "F_B_rel": None,
+    "eps_max": None, "F_max": "force", "p_K5": ("vec", "length"),
+    "p_K6": ("vec", "length"), "l0": "length",
+}
+_FACET_BODY = {
+    "centre": ("vec", "length"), "a": "length", "b": "length", "c": "length",
+    "phi_x": "angle", "phi_y": "angle", "radius": "length", "half_height": "length",
+}
+_SCHEMA: dict[str, dict[str, Any]] = {
+    "meta": {"name": str, "source": str},
+    "frames": {"r_K6_K5_x": "length", "r_K6_K5_z": "length", "phi_y_K6_K5": "angle"},
+    "disc_centre": {"o_K5_x": "length", "o_K5_z": "length"},
+    "c5": {"mass": "mass", "I_xx": "inertia", "I_yy": "inertia", "I_zz": "inertia",
+           "s_x": "length"},
+    "disc": {
+        "k_x_plus": "stiffness", "k_x_minus": "stiffness", "k_y": "stiffness",
+        "k_z_plus": "stiffness", "k_z_minus": "stiffness",
+        "k_phix": "rotational_stiffness", "k_phiy_plus": "rotational_stiffness",
+        "k_phiy_minus": "rotational_stiffness", "k_phiz": "rotational_stiffness",
+        "b_r": "damping", "b_phi": "rotational_damping",
+    },
+    "ligament_damping": {"b_l": "damping", "convention": ("elongation_rate", "strain_rate"),
+                         "past_failure": ("plateau",)},
+    "facet_contact": {"k_quadratic": "quadratic_stiffness", "u_transition": "length",
+                      "k_linear": "stiffness", "b_f": "damping", "blending_C": None,
+                      "hyperellipsoid_order": None},
+}
+_SCHEMA.update({f"ligaments.{n}": _LIGAMENT for n in LIGAMENT_NAMES})
+_SCHEMA.update({f"facets.{s}.{b}": _FACET_BODY for s in SIDES for b in ("C5", "C6")})
+
+
+@dataclass(frozen=True, eq=False)
+class DiscParams:
+    """Bilinear disc spring-dampers, thesis 2.2.1 equations and Table 2.4 (SI)."""
+
+    k_x_plus: float
+    k_x_minus: float
+    k_y: float
+    k_z_plus: float
+    k_z_minus: float
+    k_phix: float
+    k_phiy_plus: float
+    k_phiy_minus: float
+    k_phiz: float
+    b_r: float
+    b_phi: float
+
+
+@dataclass(frozen=True, eq=False)
+class LigamentParams:
+    """One ligament: Table 2.5 curve (absolute strains, forces in N), Table 2.6 points (m)."""
+
+    name: str
+    p_K5: np.ndarray
+    p_K6: np.ndarray
+    l0: float
+    eps_A: float
+    F_A: float
+    eps_B: float
+    F_B: float
+    eps_max: float
+    F_max: float
+
+
+@dataclass(frozen=True, eq=False)
+class FacetBody:
+    """One articular facet, Table 2.7 (SI): centre in its vertebra frame, Bryant x-y-z."""
+
+    centre: np.ndarray
+    a: float
+    b: float
+    c: float
+    phi_x: float
+    phi_y: float
+    radius: float
+    half_height: float
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Orientation of the facet frame in its vertebra frame, R = Rx(phi_x) Ry(phi_y)."""
+        return rot_x(self.phi_x) @ rot_y(self.phi_y)
+
+
+@dataclass(frozen=True, eq=False)
+class FacetContactParams:
+    """Contact law of eqs. 2.3/2.5 and blending constant C of eq. 2.6 (SI)."""
+
+    k_quadratic: float
+    u_transition: float
+    k_linear: float
+    b_f: float
+    blending_C: float
+    hyperellipsoid_order: float
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentParams:
+    """A complete C5-C6 parameter set in SI units."""
+
+    name: str
+    source: str
+    r_K6_K5: np.ndarray          # origin of K5 in K6 at the neutral pose [m]
+    phi_y_K6_K5: float           # neutral orientation of K5 about y of K6 [rad]
+    o_K5: np.ndarray             # disc centre D in K5 [m]
+    mass: float                  # C5 [kg]
+    inertia_com: np.ndarray      # C5 inertia about its COG, K5 axes [kg m^2]
+    com_K5: np.ndarray           # C5 COG in K5 [m]
+    disc: DiscParams
+    ligaments: tuple[LigamentParams, ...]
+    b_l: float
+    ligament_damping_convention: str
+    past_failure: str
+    contact: FacetContactParams
+    facets: dict[str, dict[str, FacetBody]] = field(default_factory=dict)
+    path: str = ""
+
+    @property
+    def R_K6_K5(self) -> np.ndarray:
+        """Neutral orientation of K5 in K6 (Table 2.3): Ry(phi_y)."""
+        return rot_y(self.phi_y_K6_K5)
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def bryant_matrix(phi: np.ndarray) -> np.ndarray:
+    """R = Rx(phi_x) Ry(phi_y) Rz(phi_z), Bryant angles x-y-z [rad] (thesis 5.1)."""
+    return rot_x(phi[0]) @ rot_y(phi[1]) @ rot_z(phi[2])
+
+
+def bryant_angles(R: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`bryant_matrix` for |phi_y| < 90 deg [rad]."""
+    phi_y = math.asin(max(-1.0, min(1.0, R[0, 2])))
+    phi_x = math.atan2(-R[1, 2], R[2, 2])
+    phi_z = math.atan2(-R[0, 1], R[0, 0])
+    return np.array([phi_x, phi_y, phi_z])
+
+
+# ---------------------------------------------------------------- loading
+
+def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, dict[str, Any]]:
+    """TOML tree -> {section path: {key: value}} for the leaf tables."""
+    out: dict[str, dict[str, Any]] = {}
+    leaves = {k: v for k, v in tree.items() if not isinstance(v, dict)}
+    if leaves:
+        out[prefix] = leaves
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
+def _suggest(name: str, options) -> str:
+    close = difflib.get_close_matches(name, list(options), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _convert(section: str, key: str, value: Any, spec: Any, where: str) -> Any:
+    name, unit = split_key(key)
+    label = f"{where}: [{section}] {key!r}"
+    if spec is str:
+        if not isinstance(value, str):
+            raise ParameterError(f"{label} must be a string, got {value!r}")
+        return value
+    if isinstance(spec, tuple) and all(isinstance(s, str) for s in spec) and spec[0] != "vec":
+        if value not in spec:
+            raise ParameterError(f"{label} = {value!r}: expected one of {', '.join(spec)}")
+        return value
+    dimension = spec[1] if isinstance(spec, tuple) else spec
+    values = value if isinstance(spec, tuple) else [value]
+    if isinstance(spec, tuple) and (not isinstance(value, list) or len(value) != 3):
+        raise ParameterError(f"{label} must be a list of 3 numbers, got {value!r}")
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ParameterError(f"{label} must be a number, got {v!r}")
+        if not math.isfinite(v):
+            raise ParameterError(f"{label} = {v!r} is not finite")
+    if dimension is None:
+        if unit not in (None, "", "-"):
+            raise ParameterError(f"{label} is dimensionless and takes no unit, got [{unit}]")
+        si = [float(v) for v in values]
+    else:
+        if unit is None:
+            raise ParameterError(f"{label} has no unit; write it as '{name} [unit]' ({dimension})")
+        si = [to_si(float(v), unit, dimension, label) for v in values]
+    return np.array(si) if isinstance(spec, tuple) else si[0]
+
+
+def _apply_overrides(tree: dict, overrides: Mapping[str, Any], where: str) -> None:
+    """Override ``"section.key [unit]" = value`` entries of a raw TOML tree in place."""
+    for path, value in overrides.items():
+        *sections, key = path.split(".")
+        name, _ = split_key(key)
+        table = tree
+        for s in sections:
+            if not isinstance(table.get(s), dict):
+                raise ParameterError(f"override {path!r}: no section {s!r} in {where}")
+            table = table[s]
+        existing = [k for k in table if split_key(k)[0] == name]
+        if not existing:
+            raise ParameterError(
+                f"override {path!r}: no key {name!r} in [{'.'.join(sections)}] of {where}"
+                + _suggest(name, [split_key(k)[0] for k in table])
+            )
+        del table[existing[0]]
+        table[key] = value
+
+
+def load_params(name_or_path: str | Path = DEFAULT_SET,
+                overrides: Mapping[str, Any] | None = None) -> SegmentParams:
+    """Load and validate a C5-C6 parameter set; return it in SI units.
+
+    ``name_or_path``: a set name in ``vertebra_model/params`` or a TOML path.
+    ``overrides``: ``{"disc_centre.o_K5_z [mm]": -7.0, ...}`` in file units.
+    """
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = PARAMS_DIR / f"{name_or_path}.toml"
+    where = str(path)
+    try:
+        tree = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ParameterError(f"parameter file not found: {where}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
+    if overrides:
+        tree = copy.deepcopy(tree)
+        _apply_overrides(tree, overrides, where)
+
+    raw = _flatten(tree)
+    for section in raw:
+        if section not in _SCHEMA:
+            raise ParameterError(f"{where}: unknown section [{section}]" + _suggest(section, _SCHEMA))
+    vals: dict[str, dict[str, Any]] = {}
+    for section, spec in _SCHEMA.items():
+        table = raw.get(section)
+        if table is None:
+            raise ParameterError(f"{where}: missing section [{section}]")
+        got: dict[str, Any] = {}
+        for key, value in table.items():
+            name, _ = split_key(key)
+            if name not in spec:
+                raise ParameterError(f"{where}: [{section}] unknown key {key!r}" + _suggest(name, spec))
+            if name in got:
+                raise ParameterError(f"{where}: [{section}] key {name!r} given twice")
+            got[name] = _convert(section, key, value, spec[name], where)
+        missing = [k for k in spec if k not in got]
+        if missing:
+            raise ParameterError(f"{where}: [{section}] missing key(s) {', '.join(missing)}")
+        vals[section] = got
+
+    ligaments = []
+    for n in LIGAMENT_NAMES:
+        g = vals[f"ligaments.{n}"]
+        lig = LigamentParams(
+            name=n, p_K5=g["p_K5"], p_K6=g["p_K6"], l0=g["l0"],
+            eps_A=g["eps_A_rel"] * g["eps_max"], F_A=g["F_A_rel"] * g["F_max"],
+            eps_B=g["eps_B_rel"] * g["eps_max"], F_B=g["F_B_rel"] * g["F_max"],
+            eps_max=g["eps_max"], F_max=g["F_max"],
+        )
+        if not (0.0 < lig.eps_A < lig.eps_B < lig.eps_max and 0.0 < lig.F_A < lig.F_B < lig.F_max):
+            raise ParameterError(f"{where}: [ligaments.{n}] points A, B, C must increase in strain and force")
+        if lig.l0 <= 0:
+            raise ParameterError(f"{where}: [ligaments.{n}] l0 must be positive")
+        ligaments.append(lig)
+    for section in ("disc", "c5"):
+        for k, v in vals[section].items():
+            if k != "s_x" and v <= 0:
+                raise ParameterError(f"{where}: [{section}] {k} = {v!r} must be positive")
+    fr, dc, c5 = vals["frames"], vals["disc_centre"], vals["c5"]
+    return SegmentParams(
+        name=vals["meta"]["name"], source=vals["meta"]["source"],
+        r_K6_K5=np.array([fr["r_K6_K5_x"], 0.0, fr["r_K6_K5_z"]]),
+        phi_y_K6_K5=fr["phi_y_K6_K5"],
+        o_K5=np.array([dc["o_K5_x"], 0.0, dc["o_K5_z"]]),
+        mass=c5["mass"], inertia_com=np.diag([c5["I_xx"], c5["I_yy"], c5["I_zz"]]),
+        com_K5=np.array([c5["s_x"], 0.0, 0.0]),
+        disc=DiscParams(**vals["disc"]),
+        ligaments=tuple(ligaments),
+        b_l=vals["ligament_damping"]["b_l"],
+        ligament_damping_convention=vals["ligament_damping"]["convention"],
+        past_failure=vals["ligament_damping"]["past_failure"],
+        contact=FacetContactParams(**vals["facet_contact"]),
+        facets={s: {b: FacetBody(**vals[f"facets.{s}.{b}"]) for b in ("C5", "C6")} for s in SIDES},
+        path=where,
+    )
