@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
-from vertebra_model.elements import blending_factor
+from vertebra_model.elements import blend_offset
 from vertebra_model.parameters import FacetBody
 from vertebra_model.spatial import cross, skew
 
@@ -156,11 +156,29 @@ class FacetPair:
         if self.model == "hyperellipsoid":
             return self._refine_hyperellipsoid(R5, p5, normal, sin_alpha)
         face5 = p5 + self.h5 * a5
-        # eq. 2.6: the force point moves from the face centre (parallel faces)
-        # to the deepest point (inclined faces) with 1 - exp(-C sin alpha).
-        point = face5 + blending_factor(sin_alpha, self.blending_C) * (w5 - face5)
+        face6 = self.p_K6_C6 + self.h6 * a6
+        # eq. 2.6: the force point moves along the radius of the cylinder whose
+        # edge penetrates, from its face centre (parallel faces) to its rim
+        # (inclined faces), by 1 - exp(-C sin alpha). The penetrated face is
+        # the one whose normal coal's contact normal is closer to.
+        w_rot = -skew(a5)  # d(a5) = w_rot @ d(omega)
+        if abs(normal @ a6) >= abs(normal @ a5):
+            m = -a6 + (a6 @ a5) * a5      # towards C6 in the face plane of C5
+            off, doff = blend_offset(m, self.r5, self.blending_C)
+            point = face5 + off
+            dm = (np.outer(a5, a6) + (a6 @ a5) * np.eye(3)) @ w_rot
+            dpoint = np.hstack([np.eye(3), -skew(face5) + doff @ dm])
+            dnormal = None                 # C6's face normal is fixed
+        else:
+            m = -a5 + (a5 @ a6) * a6      # towards C5 in the face plane of C6
+            off, doff = blend_offset(m, self.r6, self.blending_C)
+            point = face6 + off
+            dm = (np.outer(a6, a6) - np.eye(3)) @ w_rot
+            dpoint = np.hstack([np.zeros((3, 3)), doff @ dm])
+            dnormal = np.hstack([np.zeros((3, 3)), -skew(normal)])  # turns with C5's face
         return ContactGeometry(depth, normal, w5, w6, point, sin_alpha,
-                               self._state(depth, sin_alpha, w5, w6, p5, R5))
+                               self._state(depth, sin_alpha, w5, w6, p5, R5),
+                               dnormal=dnormal, dpoint=dpoint)
 
     def _support(self, R: np.ndarray, centre: np.ndarray, axes: np.ndarray,
                  d: np.ndarray, hessian: bool = False):
