@@ -121,23 +121,24 @@ def blending_factor(sin_alpha: float, C: float) -> float:
     return 1.0 - np.exp(-C * sin_alpha)
 
 
-def blend_offset(m: np.ndarray, radius: float, C: float) -> tuple[np.ndarray, np.ndarray]:
-    """Offset of the blended contact point from the face centre, eq. 2.6, and its derivative.
+def blend_offset(m: np.ndarray, radius: float, C: float):
+    """Blending of eq. 2.6 along a rim direction, with derivatives.
 
     m: the in-plane direction from the face centre towards the deepest rim
     point, of length |m| = sin(alpha) (alpha: inclination of the faces).
-    Returns r (1 - exp(-C sin alpha)) m/|m| [m] = r g(|m|) m with
-    g(s) = (1 - e^{-Cs})/s, smooth through the parallel case (g(0) = C), and
-    d(offset)/dm = r (g I + g'(s) s mhat mhat^T).
+    Returns (offset, d offset/dm, beta, d beta/dm) with
+    beta = |r_mp|/|r_0| = 1 - exp(-C sin alpha) and offset = r beta m/|m|
+    = r g(|m|) m, g(s) = (1 - e^{-Cs})/s, smooth through the parallel case.
     """
     s = float(np.sqrt(m @ m))
     if s < 1e-9:
-        return radius * C * m, radius * C * np.eye(3)
+        return radius * C * m, radius * C * np.eye(3), C * s, (C * m / s if s > 0.0 else np.zeros(3))
     e = np.exp(-C * s)
     g = (1.0 - e) / s
     dg = -0.5 * C * C if s < 1e-6 else (C * s * e - (1.0 - e)) / (s * s)
     mhat = m / s
-    return radius * g * m, radius * (g * np.eye(3) + dg * s * np.outer(mhat, mhat))
+    return (radius * g * m, radius * (g * np.eye(3) + dg * s * np.outer(mhat, mhat)),
+            1.0 - e, C * e * mhat)
 
 
 def edge_face_penetration(c1: np.ndarray, a1: np.ndarray, r1: float,

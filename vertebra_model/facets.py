@@ -57,6 +57,9 @@ class ContactGeometry:
     # of C5 about the K6 origin: d(normal) = dnormal @ delta, d(point) = dpoint @ delta.
     dnormal: np.ndarray | None = None
     dpoint: np.ndarray | None = None
+    # coal's contact normal (direction of the penetration depth) where the
+    # force direction differs from it (cylinders: the penetrated face's normal)
+    depth_normal: np.ndarray | None = None
 
 
 def _request() -> coal.CollisionRequest:
@@ -158,27 +161,34 @@ class FacetPair:
         face5 = p5 + self.h5 * a5
         face6 = self.p_K6_C6 + self.h6 * a6
         # eq. 2.6: the force point moves along the radius of the cylinder whose
-        # edge penetrates, from its face centre (parallel faces) to its rim
-        # (inclined faces), by 1 - exp(-C sin alpha). The penetrated face is
-        # the one whose normal coal's contact normal is closer to.
-        w_rot = -skew(a5)  # d(a5) = w_rot @ d(omega)
-        if abs(normal @ a6) >= abs(normal @ a5):
-            m = -a6 + (a6 @ a5) * a5      # towards C6 in the face plane of C5
-            off, doff = blend_offset(m, self.r5, self.blending_C)
-            point = face5 + off
+        # edge penetrates, from the face centre (parallel faces) to the rim
+        # (inclined faces), by beta = 1 - exp(-C sin alpha). The penetrated face
+        # is the one whose normal coal's contact normal is closer to. DECISION:
+        # the "face centre" is the midpoint fc of the two face centres, so the
+        # point does not jump when the penetrated face changes near parallel.
+        fc = 0.5 * (face5 + face6)
+        w_rot = -skew(a5)                                # d(a5) = w_rot @ d(omega)
+        dfc = 0.5 * np.hstack([np.eye(3), -skew(face5)])  # C6 is fixed
+        # The force acts along the normal of the penetrated face (thesis 2.3.2:
+        # u is perpendicular to the face penetrated by the other's edge).
+        if abs(normal @ a6) >= abs(normal @ a5):         # C5's edge on C6's face
+            m = -a6 + (a6 @ a5) * a5                     # towards C6 in C5's face plane
             dm = (np.outer(a5, a6) + (a6 @ a5) * np.eye(3)) @ w_rot
-            dpoint = np.hstack([np.eye(3), -skew(face5) + doff @ dm])
-            dnormal = None                 # C6's face normal is fixed
-        else:
-            m = -a5 + (a5 @ a6) * a6      # towards C5 in the face plane of C6
-            off, doff = blend_offset(m, self.r6, self.blending_C)
-            point = face6 + off
+            own, radius, down = face5, self.r5, 2.0 * dfc
+            force_dir, dnormal = a6, None                # C6's face normal is fixed
+        else:                                            # C6's edge on C5's face
+            m = -a5 + (a5 @ a6) * a6                     # towards C5 in C6's face plane
             dm = (np.outer(a6, a6) - np.eye(3)) @ w_rot
-            dpoint = np.hstack([np.zeros((3, 3)), doff @ dm])
-            dnormal = np.hstack([np.zeros((3, 3)), -skew(normal)])  # turns with C5's face
-        return ContactGeometry(depth, normal, w5, w6, point, sin_alpha,
+            own, radius, down = face6, self.r6, np.zeros((3, 6))
+            force_dir = -a5
+            dnormal = np.hstack([np.zeros((3, 3)), skew(a5)])  # turns with C5's face
+        off, doff, beta, dbeta = blend_offset(m, radius, self.blending_C)
+        point = fc + beta * (own - fc) + off
+        dm6 = np.hstack([np.zeros((3, 3)), dm])
+        dpoint = (dfc + beta * (down - dfc) + np.outer(own - fc, dbeta @ dm6) + doff @ dm6)
+        return ContactGeometry(depth, force_dir, w5, w6, point, sin_alpha,
                                self._state(depth, sin_alpha, w5, w6, p5, R5),
-                               dnormal=dnormal, dpoint=dpoint)
+                               dnormal=dnormal, dpoint=dpoint, depth_normal=normal)
 
     def _support(self, R: np.ndarray, centre: np.ndarray, axes: np.ndarray,
                  d: np.ndarray, hessian: bool = False):

@@ -266,7 +266,8 @@ class Segment:
                 if g is None:
                     facet_out.append((pair.side, None, 0.0))
                     continue
-                u_rate = -float(g.normal @ (v0 + cross(om, g.point)))
+                n_u = g.depth_normal if g.depth_normal is not None else g.normal
+                u_rate = -float(n_u @ (v0 + cross(om, g.witness_C5)))
                 Fc, k = el.contact_force(g.depth, u_rate, law)
                 f = Fc * g.normal
                 w[:3] += f
@@ -365,7 +366,8 @@ def _facet_force_derivative(g: ContactGeometry, f: np.ndarray, F: float, k: floa
     moves rigidly with C5 (cylinders: the blending migration is left out).
     """
     n = g.normal
-    du = -n @ np.hstack([np.eye(3), -skew(g.witness_C5)])
+    nu = g.depth_normal if g.depth_normal is not None else n
+    du = -nu @ np.hstack([np.eye(3), -skew(g.witness_C5)])
     top = k * np.outer(n, du)
     if g.dnormal is not None:
         top = top + F * g.dnormal
