@@ -1,0 +1,77 @@
+"""Benchmarks (``spinehil bench ...``): medians and p99 on this machine, never in unit tests."""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+
+def _timeit(fn: Callable[[], Any], n: int, warmup: int = 20) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    out = np.empty(n)
+    clock = time.perf_counter
+    for i in range(n):
+        t = clock()
+        fn()
+        out[i] = clock() - t
+    return out
+
+
+def machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()}
+
+
+def bench_model(n_wrench: int = 5000, n_equilibrium: int = 50, n_relax: int = 3) -> dict[str, Any]:
+    """The C5-C6 model's hot path and solvers (issue: vertebra model, performance).
+
+    - wrench(pose, twist) at a flexed, moving pose with facet contact;
+    - Newton equilibrium from neutral for flexion 1.8 Nm with 49 N preload;
+    - the same equilibrium by dynamic relaxation (forward dynamics from rest).
+    """
+    from vertebra_model.dynamics import relax
+    from vertebra_model.model import Segment
+    from vertebra_model.statics import solve_equilibrium
+
+    seg = Segment()
+    load = seg.load([0.0, 0.0, -49.0], [0.0, 1.8, 0.0])
+    eq = solve_equilibrium(seg, load)
+    # a pose half way to the flexion equilibrium, moving: facets in contact
+    R, p = seg.pose_from_q(0.5 * eq.q)
+    twist = np.array([1e-3, 0.0, -2e-4, 0.0, 0.05, 0.0])
+    t_wrench = _timeit(lambda: seg.wrench(R, p, twist), n_wrench)
+    t_eq = _timeit(lambda: solve_equilibrium(seg, load), n_equilibrium, warmup=3)
+    relaxations = []
+    t_relax = []
+    for _ in range(n_relax):
+        t = time.perf_counter()
+        relaxations.append(relax(seg, load, np.zeros(6)))
+        t_relax.append(time.perf_counter() - t)
+    rel = relaxations[-1]
+    eq_ms = float(np.median(t_eq) * 1e3)
+    relax_ms = float(np.median(t_relax) * 1e3)
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {
+        "wrench_us_median": float(np.median(t_wrench) * 1e6),
+        "wrench_us_p99": float(np.percentile(t_wrench, 99) * 1e6),
+        "wrench_calls": n_wrench,
+        "equilibrium_ms_median": eq_ms,
+        "equilibrium_ms_p99": float(np.percentile(t_eq, 99) * 1e3),
+        "equilibrium_iterations": int(eq.iterations),
+        "equilibrium_load_steps": int(eq.load_steps),
+        "equilibrium_residual": float(eq.residual),
+        "relaxation_ms_median": relax_ms,
+        "relaxation_simulated_s": float(rel.time_s),
+        "relaxation_steps": int(rel.steps),
+        "relaxation_pose_difference_max": float(np.abs(rel.q - eq.q).max()),
+        "speedup_vs_relaxation": relax_ms / eq_ms,
+        "peak_memory_MiB": peak_kib / 1024.0,
+        "targets": {"wrench_us_median": 25.0, "equilibrium_ms_median": 0.5},
+        "machine": machine(),
+    }
