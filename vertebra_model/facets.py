@@ -239,19 +239,21 @@ class FacetPair:
                 break
             step = T @ np.linalg.solve(hess, grad)
             scale = min(1.0, 0.2 / max(float(np.sqrt(step @ step)), 1e-300))  # <= ~11 deg a step
-            # backtracking: at the cusps of the support function (a direction
-            # component crossing zero) full Newton steps overshoot
+            # backtracking by thirds: at the cusps of the support function (a
+            # direction component crossing zero, o ~ |x|^(4/3)) the full Newton
+            # step is 3x too long and 1/3 of it lands on the cusp
             for _ in range(40):
                 n_try = n - scale * step
                 n_try /= np.sqrt(n_try @ n_try)
                 trial = evaluate(n_try)
                 if trial[0] <= depth:
                     break
-                scale *= 0.5
+                scale /= 3.0
             moved = scale * float(np.sqrt(step @ step))
+            decrease = depth - trial[0]
             n = n_try
             depth, grad, hess, w5, w6, S5, S6, T = trial
-            if moved < 1e-13:
+            if moved < 1e-12 or 0.0 <= decrease < 1e-17:
                 break
         else:
             raise ArithmeticError(f"{self.side} hyperellipsoid contact: normal did not converge")

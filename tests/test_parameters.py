@@ -1,0 +1,65 @@
+import math
+
+import numpy as np
+import pytest
+
+from spinehil.errors import ParameterError
+from vertebra_model.parameters import PARAMS_DIR, bryant_angles, bryant_matrix, load_params
+
+
+def test_default_set_is_si(params):
+    assert params.name == "de_jager_1996"
+    assert params.disc.k_x_plus == pytest.approx(62e3)            # 62 N/mm
+    assert params.disc.k_phiy_plus == pytest.approx(0.21 * 180 / math.pi)  # Nm/deg -> Nm/rad
+    assert params.inertia_com[0, 0] == pytest.approx(2.3e-4)       # kg cm^2 -> kg m^2
+    assert params.r_K6_K5 == pytest.approx(np.array([-2.8e-3, 0.0, 17.4e-3]))
+    fl = next(g for g in params.ligaments if g.name == "FL")
+    assert fl.eps_A == pytest.approx(0.33 * 0.21) and fl.F_B == pytest.approx(0.89 * 115)
+
+
+def _write(tmp_path, old, new):
+    text = (PARAMS_DIR / "de_jager_1996.toml").read_text()
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+def test_misspelled_key_names_key_and_file(tmp_path):
+    path = _write(tmp_path, '"k_x_plus [N/mm]"', '"k_x_pluss [N/mm]"')
+    with pytest.raises(ParameterError, match=r"k_x_pluss.*did you mean 'k_x_plus'") as e:
+        load_params(path)
+    assert str(path) in str(e.value)
+
+
+def test_missing_unit(tmp_path):
+    path = _write(tmp_path, '"k_y [N/mm]" = 73.0', '"k_y" = 73.0')
+    with pytest.raises(ParameterError, match=r"k_y.*no unit"):
+        load_params(path)
+
+
+def test_wrong_dimension_unit(tmp_path):
+    path = _write(tmp_path, '"k_y [N/mm]"', '"k_y [mm]"')
+    with pytest.raises(ParameterError, match=r"\[mm\] is a length, expected a stiffness"):
+        load_params(path)
+
+
+def test_nan_value(tmp_path):
+    path = _write(tmp_path, '"b_r [Ns/m]" = 1000.0', '"b_r [Ns/m]" = nan')
+    with pytest.raises(ParameterError, match=r"b_r.*not finite"):
+        load_params(path)
+
+
+def test_unknown_override():
+    with pytest.raises(ParameterError, match="o_K5_q"):
+        load_params(overrides={"disc_centre.o_K5_q [mm]": 1.0})
+
+
+def test_override_converts_units():
+    p = load_params(overrides={"disc_centre.o_K5_z [m]": -0.007})
+    assert p.o_K5[2] == pytest.approx(-0.007)
+
+
+def test_bryant_round_trip():
+    phi = np.array([0.1, -0.3, 0.25])
+    assert bryant_angles(bryant_matrix(phi)) == pytest.approx(phi)

@@ -1,0 +1,60 @@
+import math
+
+import numpy as np
+import pytest
+
+from spinehil.errors import InputError, SolverError
+from vertebra_model.dynamics import relax
+from vertebra_model.statics import load_curve, solve_equilibrium
+
+
+def test_equilibrium_residual(segment):
+    for M in ([0, 1.8, 0], [1.8, 0, 0], [0, 0, -1.8], [0, -1.8, 0]):
+        eq = solve_equilibrium(segment, segment.load([0, 0, -49], M))
+        assert eq.residual < 1e-9
+        # the tissue wrench balances the load about K5
+        R, p = segment.pose_from_q(eq.q)
+        w = segment.wrench(R, p)
+        assert w[:3] == pytest.approx(-np.array([0, 0, -49.0]), abs=1e-7)
+        assert w[3:] == pytest.approx(-np.array(M, dtype=float), abs=1e-9)
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+def test_left_right_mirror_symmetry(segment, axis):
+    """Lateral bending (Mx) and axial rotation (Mz) to the left and right are mirror images."""
+    M = np.zeros(3)
+    M[axis] = 1.8
+    dl = segment.displacement(solve_equilibrium(segment, segment.load([0, 0, -49], M)).q)
+    dr = segment.displacement(solve_equilibrium(segment, segment.load([0, 0, -49], -M)).q)
+    mirror = np.array([1, -1, 1, -1, 1, -1])  # y, phi_x, phi_z change sign
+    assert dr == pytest.approx(mirror * dl, abs=1e-9)
+
+
+def test_unloaded_equilibrium_is_reported(segment):
+    eq = solve_equilibrium(segment, segment.load([0, 0, 0], [0, 0, 0]))
+    assert eq.residual < 1e-9
+    # the neutral pose is not an equilibrium (facets overlap, ARCHITECTURE.md item 9)
+    assert np.abs(eq.q).max() > 1e-5
+    assert np.abs(segment.displacement(eq.q)[:3]).max() < 1e-3
+
+
+def test_continuation_is_monotonic(segment):
+    curve = load_curve(segment, segment.load([0, 0, -49], [0, 0, 0]), segment.load([0, 0, 0], [0, 1.8, 0]), 6)
+    phiy = [e.q[4] for e in curve]
+    assert np.all(np.diff(phiy) > 0)
+
+
+def test_bad_loads(segment):
+    with pytest.raises(InputError, match="finite"):
+        segment.load([0, 0, math.nan], [0, 0, 0])
+    with pytest.raises(SolverError, match="cannot be carried"):
+        solve_equilibrium(segment, segment.load([0, 0, -1e5], [0, 0, 0]))
+    with pytest.raises(InputError, match="load point"):
+        segment.load([0, 0, 0], [0, 0, 0], point="K7")
+
+
+def test_dynamic_relaxation_reaches_the_newton_pose(segment):
+    load = segment.load([0, 0, -49], [0, 1.8, 0])
+    eq = solve_equilibrium(segment, load)
+    rest = relax(segment, load, np.zeros(6), dt_s=1e-4)
+    assert rest.q == pytest.approx(eq.q, abs=1e-6)
