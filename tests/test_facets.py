@@ -71,7 +71,8 @@ def test_blended_point_moves_smoothly_from_centre_to_rim():
     assert np.linalg.norm(pts[0] - [0, 0, H - 0.025e-3]) < 1e-9   # parallel: mid face centres
     beta = 1 - np.exp(-60 * np.sin(np.radians(8)))
     assert arms[-1] == pytest.approx(6e-3 * beta, rel=2e-3)        # inclined: at the rim
-    assert np.max(np.linalg.norm(np.diff(pts, axis=0), axis=1)) < 0.6e-3  # no jumps on a 0.2 deg grid
+    # continuous: no step larger than the eq. 2.6 slope r C allows on a 0.2 deg grid
+    assert np.max(np.linalg.norm(np.diff(pts, axis=0), axis=1)) < 1.05 * 6e-3 * 60 * np.radians(0.2)
 
 
 def test_hyperellipsoid_depth_aligned():
