@@ -1,0 +1,54 @@
+import json
+
+import pytest
+
+from spinehil.cli import main, parse_load_arg
+from spinehil.errors import InputError
+
+
+def test_solve_writes_pose_and_elements(tmp_path):
+    out = tmp_path / "s.json"
+    assert main(["solve", "--load", "Fx=0,Fy=0,Fz=-49,Mx=0,My=1.8,Mz=0", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert set(d["pose"]) == {"x_mm", "y_mm", "z_mm", "phix_deg", "phiy_deg", "phiz_deg"}
+    for k in ("ALL", "PLL", "FL", "ISL", "CL_left", "CL_right", "facet_left", "facet_right", "disc"):
+        assert k in d["elements"]
+    assert "state" in d["elements"]["facet_left"] and "strain" in d["elements"]["FL"]
+    assert d["residual"] < 1e-9 and d["iterations"] > 0
+    assert d["pose"]["phiy_deg"] > 1.0
+
+
+@pytest.mark.parametrize("arg,match", [("Fx=0,Mq=1", "Mq"), ("Fz=nan", "not finite"),
+                                       ("Fz=-49N", "not a number"), ("Fz", "NAME=VALUE"),
+                                       ("Fz=1,Fz=2", "twice")])
+def test_bad_load_arguments(arg, match):
+    with pytest.raises(InputError, match=match):
+        parse_load_arg(arg)
+
+
+def test_error_exit_and_no_partial_file(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    assert main(["solve", "--load", "Fz=-100000", "--json", str(out)]) == 2
+    assert "cannot be carried" in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_misspelled_parameter_file(tmp_path, capsys):
+    from vertebra_model.parameters import PARAMS_DIR
+    bad = tmp_path / "bad.toml"
+    bad.write_text((PARAMS_DIR / "de_jager_1996.toml").read_text().replace('"b_f [Ns/m]"', '"bf [Ns/m]"'))
+    out = tmp_path / "s.json"
+    assert main(["solve", "--load", "My=1", "--params", str(bad), "--json", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "bf" in err and str(bad) in err
+    assert not out.exists()
+
+
+def test_validate_cli_json_and_plot(tmp_path, capsys):
+    j, p = tmp_path / "v.json", tmp_path / "v.png"
+    assert main(["validate", "moroney", "--facets", "cylinder", "--json", str(j), "--plot", str(p)]) == 0
+    d = json.loads(j.read_text())
+    assert d["facets"] == "cylinder" and len(d["cases"]) == 9
+    assert "calibrated" in d and "solver" in d
+    assert p.stat().st_size > 10000
+    assert "FLX" in capsys.readouterr().out
