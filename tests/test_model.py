@@ -73,12 +73,14 @@ def test_forces_are_minus_gradient_of_energy(params, elements, facets):
 def test_wrench_at_pose_and_twist(segment):
     q = QS[0]
     R, p = segment.pose_from_q(q)
-    w = segment.wrench(R, p)
+    w = segment.wrench(R, p, precise=True)
     ev = segment.evaluate(q)
     # same virtual work as the generalized forces: tau = J_K5^T w with J about K5
     J = ev.J.copy()
     J[:3] += np.cross(J[3:].T, p).T  # world-origin twist -> velocity of the K5 origin
     assert J.T @ w == pytest.approx(ev.tau, rel=1e-9, abs=1e-9)
+    # the HIL default asks coal at 1e-8 m instead of 1e-10 m
+    assert segment.wrench(R, p) == pytest.approx(w, rel=2e-5, abs=1e-6)
     twist = np.array([1e-3, -2e-3, 5e-4, 0.1, -0.05, 0.02])
     dw = segment.wrench(R, p, twist) - w
     assert dw @ twist < 0.0  # damping dissipates

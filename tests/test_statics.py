@@ -14,7 +14,7 @@ def test_equilibrium_residual(segment):
         assert eq.residual < 1e-9
         # the tissue wrench balances the load about K5
         R, p = segment.pose_from_q(eq.q)
-        w = segment.wrench(R, p)
+        w = segment.wrench(R, p, precise=True)
         assert w[:3] == pytest.approx(-np.array([0, 0, -49.0]), abs=1e-7)
         assert w[3:] == pytest.approx(-np.array(M, dtype=float), abs=1e-9)
 

@@ -1,4 +1,7 @@
-"""Pure force laws of the C5-C6 tissues (thesis 2.2.1-2.3.2), vectorised, SI units.
+"""Pure force laws of the C5-C6 tissues (thesis 2.2.1-2.3.2), SI units.
+
+The laws themselves are compiled in :mod:`vertebra_model.kernels` (their one
+home, shared with the hot path); these are the documented Python entry points.
 
 No geometry and no state here: each function maps deflections (and rates) to
 forces and their derivatives. Geometry lives in :mod:`vertebra_model.model`
@@ -9,7 +12,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from vertebra_model import kernels
 from vertebra_model.parameters import DiscParams, FacetContactParams, LigamentParams
+
+
+def disc_arrays(disc: DiscParams) -> np.ndarray:
+    """(3, 6) array of the disc: stiffness for q >= 0, for q < 0, damping (Table 2.4, 2.2.1)."""
+    return np.array([
+        [disc.k_x_plus, disc.k_y, disc.k_z_plus, disc.k_phix, disc.k_phiy_plus, disc.k_phiz],
+        [disc.k_x_minus, disc.k_y, disc.k_z_minus, disc.k_phix, disc.k_phiy_minus, disc.k_phiz],
+        [disc.b_r] * 3 + [disc.b_phi] * 3,
+    ])
 
 
 def disc_generalized_force(q: np.ndarray, v: np.ndarray, disc: DiscParams) -> np.ndarray:
@@ -22,24 +35,14 @@ def disc_generalized_force(q: np.ndarray, v: np.ndarray, disc: DiscParams) -> np
     sign of the deflection: k_x+ for dr_x >= 0 (AS), k_z- for dr_z < 0 (CMP),
     k_phiy+ for phi_y >= 0 (FLX), Table 2.4.
     """
-    return -(disc_stiffness(q, disc) * q + damping_vector(disc) * v)
+    k = disc_arrays(disc)
+    return kernels.disc_force(np.asarray(q, float), np.asarray(v, float), k[0], k[1], k[2])[0]
 
 
 def disc_stiffness(q: np.ndarray, disc: DiscParams) -> np.ndarray:
     """Diagonal of the disc stiffness at deflection q [N/m x3, Nm/rad x3], Table 2.4."""
-    return np.array([
-        disc.k_x_plus if q[0] >= 0.0 else disc.k_x_minus,
-        disc.k_y,
-        disc.k_z_plus if q[2] >= 0.0 else disc.k_z_minus,
-        disc.k_phix,
-        disc.k_phiy_plus if q[4] >= 0.0 else disc.k_phiy_minus,
-        disc.k_phiz,
-    ])
-
-
-def damping_vector(disc: DiscParams) -> np.ndarray:
-    """Disc damping [Ns/m x3, Nms/rad x3]: b_r, b_phi of thesis 2.2.1."""
-    return np.array([disc.b_r] * 3 + [disc.b_phi] * 3)
+    k = disc_arrays(disc)
+    return kernels.disc_force(np.asarray(q, float), np.zeros(6), k[0], k[1], k[2])[1]
 
 
 class LigamentCurves:
@@ -53,21 +56,12 @@ class LigamentCurves:
     def __init__(self, ligaments: tuple[LigamentParams, ...]):
         self.eps = np.array([[0.0, g.eps_A, g.eps_B, g.eps_max] for g in ligaments])
         self.F = np.array([[0.0, g.F_A, g.F_B, g.F_max] for g in ligaments])
-        self.slope = np.diff(self.F, axis=1) / np.diff(self.eps, axis=1)  # (n, 3) [N]
 
     def elastic(self, eps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Elastic force F_el(eps) [N], dF_el/deps [N] and a failed flag (eps > eps_max)."""
-        e = self.eps
-        seg = (eps[:, None] >= e[:, 1:]).sum(axis=1)  # 0: O-A, 1: A-B, 2: B-C, 3: failed
-        rows = np.arange(len(eps))
-        segc = np.minimum(seg, 2)
-        slope = self.slope[rows, segc]
-        F = self.F[rows, segc] + slope * (eps - e[rows, segc])
-        failed = seg >= 3
-        F = np.where(failed, self.F[:, 3], F)
-        dF = np.where(failed, 0.0, slope)
-        slack = eps < 0.0
-        return np.where(slack, 0.0, F), np.where(slack, 0.0, dF), failed
+        """Elastic force F_el(eps) [N], dF_el/deps [N] and a failed flag (eps >= eps_max)."""
+        out = [kernels.ligament_elastic(float(e), self.eps[i], self.F[i]) for i, e in enumerate(eps)]
+        F, dF, failed = (np.array(x) for x in zip(*out))
+        return F, dF, failed.astype(bool)
 
 
 def ligament_force(eps: np.ndarray, length_rate: np.ndarray, l0: np.ndarray,
@@ -81,10 +75,11 @@ def ligament_force(eps: np.ndarray, length_rate: np.ndarray, l0: np.ndarray,
     (eps < 0); never compressive (the damping term cannot push). Returns the
     tension [N], dF/dl [N/m] of the elastic part, and the failed flag.
     """
-    F_el, dF_deps, failed = curves.elastic(eps)
-    rate = length_rate if convention == "elongation_rate" else length_rate / l0
-    F = np.where(eps >= 0.0, np.maximum(F_el + b_l * rate, 0.0), 0.0)
-    return F, dF_deps / l0, failed
+    out = [kernels.ligament_tension(float(e), float(r), float(l), curves.eps[i], curves.F[i],
+                                    b_l, convention == "strain_rate")
+           for i, (e, r, l) in enumerate(zip(eps, length_rate, l0))]
+    F, dF, failed = (np.array(x) for x in zip(*out))
+    return F, dF, failed.astype(bool)
 
 
 def contact_force(u: float, u_rate: float, law: FacetContactParams) -> tuple[float, float]:
@@ -95,14 +90,8 @@ def contact_force(u: float, u_rate: float, law: FacetContactParams) -> tuple[flo
     180 + 1.2e6 (u - u_t) beyond; the damping part never makes it tensile (the
     facets cannot pull: clamped at zero).
     """
-    if u <= 0.0:
-        return 0.0, 0.0
-    if u <= law.u_transition:
-        F_el, k = law.k_quadratic * u * u, 2.0 * law.k_quadratic * u
-    else:
-        F_el = law.k_quadratic * law.u_transition ** 2 + law.k_linear * (u - law.u_transition)
-        k = law.k_linear
-    return max(F_el + law.b_f * u_rate, 0.0), k
+    return kernels.contact_law(float(u), float(u_rate), law.k_quadratic, law.u_transition,
+                               law.k_linear, law.b_f)
 
 
 def contact_energy(u: float, law: FacetContactParams) -> float:
@@ -116,29 +105,17 @@ def contact_energy(u: float, law: FacetContactParams) -> float:
     return law.k_quadratic * ut ** 3 / 3.0 + F_t * (u - ut) + 0.5 * law.k_linear * (u - ut) ** 2
 
 
-def blending_factor(sin_alpha: float, C: float) -> float:
-    """|r_mp| / |r_0| = 1 - exp(-C sin(alpha)), eq. 2.6 (alpha: inclination of the faces)."""
-    return 1.0 - np.exp(-C * sin_alpha)
-
-
 def blend_offset(m: np.ndarray, radius: float, C: float):
     """Blending of eq. 2.6 along a rim direction, with derivatives.
 
     m: the in-plane direction from the face centre towards the deepest rim
-    point, of length |m| = sin(alpha) (alpha: inclination of the faces).
-    Returns (offset, d offset/dm, beta, d beta/dm) with
-    beta = |r_mp|/|r_0| = 1 - exp(-C sin alpha) and offset = r beta m/|m|
-    = r g(|m|) m, g(s) = (1 - e^{-Cs})/s, smooth through the parallel case.
+    point, of length |m| = sin(alpha) (alpha: inclination of the faces);
+    radius [m]; C: blending constant. Returns (offset [m], d offset/dm, beta,
+    d beta/dm) with beta = |r_mp|/|r_0| = 1 - exp(-C sin alpha) and
+    offset = r beta m/|m| = r g(|m|) m, g(s) = (1 - e^{-Cs})/s, smooth
+    through the parallel case.
     """
-    s = float(np.sqrt(m @ m))
-    if s < 1e-9:
-        return radius * C * m, radius * C * np.eye(3), C * s, (C * m / s if s > 0.0 else np.zeros(3))
-    e = np.exp(-C * s)
-    g = (1.0 - e) / s
-    dg = -0.5 * C * C if s < 1e-6 else (C * s * e - (1.0 - e)) / (s * s)
-    mhat = m / s
-    return (radius * g * m, radius * (g * np.eye(3) + dg * s * np.outer(mhat, mhat)),
-            1.0 - e, C * e * mhat)
+    return kernels.blend_offset(np.asarray(m, float), float(radius), float(C))
 
 
 def edge_face_penetration(c1: np.ndarray, a1: np.ndarray, r1: float,

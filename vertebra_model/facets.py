@@ -5,8 +5,9 @@ Two variants, selectable:
 * ``cylinder`` (the thesis's MOBILE model, 2.3.2): each facet is a thin
   cylinder (plate); the contact of their end faces covers the four situations
   of Figure 2.13 (edge-face, face-edge, edge-edge, face-face). coal's GJK/EPA
-  gives penetration depth, normal and witness points; the force point is
-  blended from the face centre to the witness point by eq. 2.6.
+  gives penetration depth, normal and witness points; the force acts along the
+  penetrated face's normal at the point blended by eq. 2.6
+  (:func:`vertebra_model.kernels.cylinder_contact`).
 * ``hyperellipsoid`` (de Jager's MADYMO model, eq. 2.2): each facet is a
   4th-order hyperellipsoid, tessellated finely into a coal convex hull; the
   penetration is the distance between the tangent planes at the contact.
@@ -22,14 +23,17 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
-from vertebra_model.elements import blend_offset
+from vertebra_model import kernels
 from vertebra_model.parameters import FacetBody
 from vertebra_model.spatial import cross, skew
 
 FACET_MODELS = ("cylinder", "hyperellipsoid")
 # coal's GJK/EPA tolerances [m]: the facet law is 1.2e6 N/m stiff, so the
-# default 1e-6 m would be 1.2 N of noise; 1e-10 m is 1e-4 N.
+# default 1e-6 m would be ~0.2 N of noise. The statics need 1e-10 m (1e-4 N,
+# below the 1e-10 relative residual); the HIL wrench uses 1e-8 m (~3e-4 N of
+# depth noise measured, far below the 0.625 N load cell) at half the cost.
 _TOLERANCE_M = 1e-10
+_FAST_TOLERANCE_M = 1e-8
 # Broad-phase margin for the tessellated hyperellipsoids [m] (their sag is < 0.02 mm).
 _HULL_MARGIN_M = 1e-4
 _NEWTON_MAX_IT = 50
@@ -62,12 +66,12 @@ class ContactGeometry:
     depth_normal: np.ndarray | None = None
 
 
-def _request() -> coal.CollisionRequest:
+def _request(tolerance: float = _TOLERANCE_M) -> coal.CollisionRequest:
     req = coal.CollisionRequest()
     req.num_max_contacts = 1
     req.enable_contact = True
-    req.gjk_tolerance = _TOLERANCE_M
-    req.epa_tolerance = _TOLERANCE_M
+    req.gjk_tolerance = tolerance
+    req.epa_tolerance = tolerance
     req.epa_max_iterations = 256
     req.gjk_max_iterations = 256
     return req
@@ -112,6 +116,7 @@ class FacetPair:
         self.r5, self.r6 = body5.radius, body6.radius
         self.h5, self.h6 = body5.half_height, body6.half_height
         self.request, self.result = _request(), coal.CollisionResult()
+        self.request_fast = _request(_FAST_TOLERANCE_M)
         if model == "cylinder":
             self.shape5 = coal.Cylinder(body5.radius, 2.0 * body5.half_height)
             self.shape6 = coal.Cylinder(body6.radius, 2.0 * body6.half_height)
@@ -121,6 +126,7 @@ class FacetPair:
             self.shape5 = _convex(hyperellipsoid_points(body5.a, body5.b, body5.c, order))
             self.shape6 = _convex(hyperellipsoid_points(body6.a, body6.b, body6.c, order))
             self.request.security_margin = _HULL_MARGIN_M
+            self.request_fast.security_margin = _HULL_MARGIN_M
             self.axes5 = np.array([body5.a, body5.b, body5.c])
             self.axes6 = np.array([body6.a, body6.b, body6.c])
             self.p_support = order / (order - 1.0)
@@ -134,58 +140,53 @@ class FacetPair:
         self.face6_sign = 1.0 if d @ self.R_K6_C6[:, 2] >= 0.0 else -1.0
         self.face5_sign = 1.0 if -d @ R5[:, 2] >= 0.0 else -1.0
 
+        self.geo = np.concatenate([self.R_J_C5.ravel(), self.p_J_C5, self.R_K6_C6.ravel(),
+                                   self.p_K6_C6, [self.face5_sign, self.face6_sign, self.h5,
+                                                  self.h6, self.r5, self.r6]])
+        assert self.geo.shape == (kernels.GEO_WIDTH,)
+
     def pose_C5(self, R_J: np.ndarray, p_J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the C5 facet frame given the world pose (R_J, p_J) of frame J."""
         return R_J @ self.R_J_C5, R_J @ self.p_J_C5 + p_J
 
-    def contact(self, R_J: np.ndarray, p_J: np.ndarray) -> ContactGeometry | None:
-        """Contact geometry at the world pose (R_J, p_J) of joint frame J; None if apart."""
-        R5, p5 = self.pose_C5(R_J, p_J)
-        self.tf5.setRotation(R5)
-        self.tf5.setTranslation(p5)
-        self.result.clear()
-        self.collide(self.tf5, self.tf6, self.request, self.result)
-        if not self.result.isCollision():
+    def coal_contact(self, R_J: np.ndarray, p_J: np.ndarray, R5=None, p5=None, precise=True):
+        """coal's collision of the two shapes (hot path).
+
+        Returns None when apart, else (depth [m], normal (direction of the
+        force on C5), witness on C5, witness on C6, R5, p5). (R5, p5), the
+        world pose of the C5 facet, may be given when already computed;
+        ``precise`` False uses the faster 1e-8 m tolerance (HIL wrench).
+        """
+        if R5 is None:
+            R5, p5 = self.pose_C5(R_J, p_J)
+        tf5 = self.tf5
+        tf5.setRotation(R5)
+        tf5.setTranslation(p5)
+        res = self.result
+        res.clear()
+        self.collide(tf5, self.tf6, self.request if precise else self.request_fast, res)
+        if not res.isCollision():
             return None
-        c = self.result.getContact(0)
+        c = res.getContact(0)
         depth = -c.penetration_depth
         if depth <= 0.0:
             return None
-        normal = -np.asarray(c.normal)  # coal: from C5 to C6; the force on C5 points back
-        w5, w6 = np.asarray(c.getNearestPoint1()), np.asarray(c.getNearestPoint2())
-        a5 = self.face5_sign * R5[:, 2]
-        a6 = self.face6_sign * self.R_K6_C6[:, 2]
-        sin_alpha = float(np.sqrt(cross(a5, a6) @ cross(a5, a6)))
+        # coal's normal points from C5 to C6; the force on C5 points back
+        return depth, -c.normal, c.getNearestPoint1(), c.getNearestPoint2(), R5, p5
+
+    def contact(self, R_J: np.ndarray, p_J: np.ndarray) -> ContactGeometry | None:
+        """Full contact geometry at the world pose (R_J, p_J) of joint frame J; None if apart."""
+        raw = self.coal_contact(R_J, p_J)
+        if raw is None:
+            return None
+        depth, normal, w5, w6, R5, p5 = raw
         if self.model == "hyperellipsoid":
-            return self._refine_hyperellipsoid(R5, p5, normal, sin_alpha)
-        face5 = p5 + self.h5 * a5
-        face6 = self.p_K6_C6 + self.h6 * a6
-        # eq. 2.6: the force point moves along the radius of the cylinder whose
-        # edge penetrates, from the face centre (parallel faces) to the rim
-        # (inclined faces), by beta = 1 - exp(-C sin alpha). The penetrated face
-        # is the one whose normal coal's contact normal is closer to. DECISION:
-        # the "face centre" is the midpoint fc of the two face centres, so the
-        # point does not jump when the penetrated face changes near parallel.
-        fc = 0.5 * (face5 + face6)
-        w_rot = -skew(a5)                                # d(a5) = w_rot @ d(omega)
-        dfc = 0.5 * np.hstack([np.eye(3), -skew(face5)])  # C6 is fixed
-        # The force acts along the normal of the penetrated face (thesis 2.3.2:
-        # u is perpendicular to the face penetrated by the other's edge).
-        if abs(normal @ a6) >= abs(normal @ a5):         # C5's edge on C6's face
-            m = -a6 + (a6 @ a5) * a5                     # towards C6 in C5's face plane
-            dm = (np.outer(a5, a6) + (a6 @ a5) * np.eye(3)) @ w_rot
-            own, radius, down = face5, self.r5, 2.0 * dfc
-            force_dir, dnormal = a6, None                # C6's face normal is fixed
-        else:                                            # C6's edge on C5's face
-            m = -a5 + (a5 @ a6) * a6                     # towards C5 in C6's face plane
-            dm = (np.outer(a6, a6) - np.eye(3)) @ w_rot
-            own, radius, down = face6, self.r6, np.zeros((3, 6))
-            force_dir = -a5
-            dnormal = np.hstack([np.zeros((3, 3)), skew(a5)])  # turns with C5's face
-        off, doff, beta, dbeta = blend_offset(m, radius, self.blending_C)
-        point = fc + beta * (own - fc) + off
-        dm6 = np.hstack([np.zeros((3, 3)), dm])
-        dpoint = (dfc + beta * (down - dfc) + np.outer(own - fc, dbeta @ dm6) + doff @ dm6)
+            a5 = self.face5_sign * R5[:, 2]
+            a6 = self.face6_sign * self.R_K6_C6[:, 2]
+            sin_alpha = float(np.sqrt(cross(a5, a6) @ cross(a5, a6)))
+            return self.refine_hyperellipsoid(R5, p5, normal, sin_alpha)
+        force_dir, point, dpoint, dnormal, sin_alpha = kernels.cylinder_contact(
+            R_J, p_J, self.geo, normal, self.blending_C)
         return ContactGeometry(depth, force_dir, w5, w6, point, sin_alpha,
                                self._state(depth, sin_alpha, w5, w6, p5, R5),
                                dnormal=dnormal, dpoint=dpoint, depth_normal=normal)
@@ -221,7 +222,7 @@ class FacetPair:
             return depth, grad, hess, w5, w6, S5, S6, T
         return evaluate
 
-    def _refine_hyperellipsoid(self, R5, p5, n_coal, sin_alpha) -> ContactGeometry | None:
+    def refine_hyperellipsoid(self, R5, p5, n_coal, sin_alpha) -> ContactGeometry | None:
         """Penetration of two hyperellipsoids (thesis 2.2.2, eq. 2.2).
 
         The depth is the minimum over unit n of the overlap o(n) = H6(n) + H5(-n)

@@ -18,16 +18,16 @@ world joint Jacobian J, and the tangent stiffness is analytic (see
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
 from spinehil.errors import InputError
 from vertebra_model import elements as el
+from vertebra_model import kernels
 from vertebra_model.facets import FACET_MODELS, ContactGeometry, FacetPair
 from vertebra_model.parameters import SegmentParams, bryant_angles, load_params
-from vertebra_model.spatial import cross, skew, sum_cross
 
 ELEMENTS = ("disc", "ligaments", "facets")
 JOINT_NAMES = ("disc_dx", "disc_dy", "disc_dz", "disc_phix", "disc_phiy", "disc_phiz")
@@ -105,7 +105,7 @@ class Evaluation:
     stiffness: K = -d tau / d q (or None); J: world joint Jacobian of C5;
     wrench_points: wrench of all point forces about the K6 origin [N, Nm];
     force_scale: sum of element force magnitudes [N] (moments / L_CHAR) for
-    relative residuals.
+    relative residuals; details of the facets: :meth:`Segment.facet_contacts`.
     """
 
     q: np.ndarray
@@ -121,7 +121,7 @@ class Evaluation:
     ligament_strain: np.ndarray
     ligament_force: np.ndarray
     ligament_failed: np.ndarray
-    facets: list = field(default_factory=list)  # (side, ContactGeometry | None, force_N)
+    facet_force: np.ndarray  # per facet pair [N]
     force_scale: float = 0.0
 
 
@@ -164,6 +164,20 @@ class Segment:
             for side, b in p.facets.items()
         ]
         self._use = {e: (e in self.elements) for e in ELEMENTS}
+        # arrays for the compiled assembly, built once (kernels.tissue_forces)
+        self._use_arr = np.array([self._use[e] for e in ELEMENTS])
+        self._disc_k = el.disc_arrays(p.disc)
+        self._lig_par = np.array([p.b_l, 1.0 if p.ligament_damping_convention == "strain_rate" else 0.0])
+        c = p.contact
+        self._law = np.array([c.k_quadratic, c.u_transition, c.k_linear, c.b_f, c.blending_C])
+        n_f = len(self.facet_pairs)
+        self._geo = np.array([pair.geo for pair in self.facet_pairs]).reshape(n_f, kernels.GEO_WIDTH)
+        self._contacts = np.zeros((n_f, kernels.CONTACT_WIDTH))
+        self._given = np.zeros((n_f, 42))
+        self._lig_out = np.zeros((len(self.lig_l0), 4))
+        self._fac_out = np.zeros((n_f, kernels.FACET_OUT_WIDTH))
+        self._no_load = np.zeros(10)
+        self._zero6 = np.zeros(6)
 
     # ------------------------------------------------------------ kinematics
     def load_point_J(self, name: str = "K5") -> np.ndarray:
@@ -213,115 +227,105 @@ class Segment:
         ``tangent``, K = -d tau/d q (static part, v = 0 terms) is assembled
         analytically: K = K_disc - J^T D J - G(w), where D = dw/dX for a spatial
         displacement of C5 and G_ij = w . (J_j x J_i) (j < i) is the
-        derivative of the world Jacobian of the serial chain. For facets the
-        normal is held fixed and the migration of the blended point is left out
-        (envelope theorem: the depth rate is the normal velocity of the witness).
+        derivative of the world Jacobian of the serial chain. The facet depth
+        rate is the normal velocity of coal's witness point (envelope theorem);
+        the motion of the force point and direction is exact for both variants.
         """
-        v = np.zeros(6) if v is None else v
+        q = np.asarray(q, dtype=float)
+        v = self._zero6 if v is None else np.asarray(v, dtype=float)
         model, data = self.model, self.data
         pin.computeJointJacobians(model, data, q)
         M = data.oMi[self.jid]
         R, t = M.rotation, M.translation
         J = pin.getJointJacobian(model, data, self.jid, pin.ReferenceFrame.WORLD)
-        V = J @ v
-        v0, om = V[:3], V[3:]
-        w = np.zeros(6)
-        D = np.zeros((6, 6)) if tangent else None
-        scale = 0.0
-
-        if self._use["disc"]:
-            tau_disc = el.disc_generalized_force(q, v, self.params.disc)
-            scale += float(np.abs(tau_disc[:3]).sum() + np.abs(tau_disc[3:]).sum() / L_CHAR)
-        else:
-            tau_disc = np.zeros(6)
-
-        n_lig = len(self.lig_l0)
-        lig_len, lig_eps = np.zeros(n_lig), np.zeros(n_lig)
-        lig_F, lig_failed = np.zeros(n_lig), np.zeros(n_lig, dtype=bool)
-        if self._use["ligaments"]:
-            P = self.lig_P_J @ R.T + t
-            d = self.lig_P_K6 - P
-            lig_len = np.sqrt((d * d).sum(axis=1))
-            u = d / lig_len[:, None]
-            lig_eps = (lig_len - self.lig_l0) / self.lig_l0
-            rate = -(u * (v0 + P @ skew(om).T)).sum(axis=1)
-            lig_F, dF_dl, lig_failed = el.ligament_force(
-                lig_eps, rate, self.lig_l0, self.lig_curves, self.params.b_l,
-                self.params.ligament_damping_convention)
-            f = lig_F[:, None] * u
-            w[:3] += f.sum(axis=0)
-            w[3:] += sum_cross(P, f)
-            scale += float(lig_F.sum())
-            if tangent:
-                for i in np.flatnonzero(lig_F > 0.0):
-                    uu = np.outer(u[i], u[i])
-                    A = -(dF_dl[i] * uu + lig_F[i] / lig_len[i] * (np.eye(3) - uu))
-                    D += _point_force_derivative(P[i], f[i], A, P[i])
-
-        facet_out = []
-        if self._use["facets"]:
-            law = self.params.contact
-            for pair in self.facet_pairs:
-                g = pair.contact(R, t)
-                if g is None:
-                    facet_out.append((pair.side, None, 0.0))
-                    continue
-                n_u = g.depth_normal if g.depth_normal is not None else g.normal
-                u_rate = -float(n_u @ (v0 + cross(om, g.witness_C5)))
-                Fc, k = el.contact_force(g.depth, u_rate, law)
-                f = Fc * g.normal
-                w[:3] += f
-                w[3:] += cross(g.point, f)
-                scale += Fc
-                facet_out.append((pair.side, g, Fc))
-                if tangent:
-                    D += _facet_force_derivative(g, f, Fc, k)
-
-        if load is not None:
-            p_L = R @ load.point_J + t
-            w[:3] += load.force
-            w[3:] += cross(p_L, load.force) + load.moment
-            scale += float(np.linalg.norm(load.force) + np.linalg.norm(load.moment) / L_CHAR)
-            if tangent:
-                D += _point_force_derivative(p_L, load.force, np.zeros((3, 3)), p_L)
-
-        tau = tau_disc + J.T @ w
-        K = None
-        if tangent:
-            K = -J.T @ D @ J - _jacobian_derivative_term(J, w)
-            if self._use["disc"]:
-                K += np.diag(el.disc_stiffness(q, self.params.disc))
-        return Evaluation(q=q, v=v, tau=tau, tau_disc=tau_disc, stiffness=K, J=J, R_J=R, p_J=t,
-                          wrench_points=w, ligament_length=lig_len, ligament_strain=lig_eps,
-                          ligament_force=lig_F, ligament_failed=lig_failed, facets=facet_out,
+        tau, K, w, scale = self._forces(q, v, J, R, t, tangent, load)
+        return Evaluation(q=q, v=v, tau=tau, tau_disc=self._tau_disc(q, v), stiffness=K if tangent else None,
+                          J=J, R_J=R, p_J=t, wrench_points=w,
+                          ligament_length=self._lig_out[:, 0].copy(),
+                          ligament_strain=self._lig_out[:, 1].copy(),
+                          ligament_force=self._lig_out[:, 2].copy(),
+                          ligament_failed=self._lig_out[:, 3] > 0.5,
+                          facet_force=self._fac_out[:, kernels.O_F].copy(),
                           force_scale=scale)
 
+    def _tau_disc(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        if not self._use["disc"]:
+            return np.zeros(6)
+        return kernels.disc_force(q, v, self._disc_k[0], self._disc_k[1], self._disc_k[2])[0]
+
+    def _forces(self, q, v, J, R, t, tangent, load, precise=True):
+        """coal contacts, then the compiled assembly (kernels.tissue_forces)."""
+        self._coal_contacts(R, t, *kernels.facet_poses(R, t, self._geo), precise)
+        load_row = self._no_load if load is None else \
+            np.concatenate([[1.0], load.force, load.moment, load.point_J])
+        return kernels.tissue_forces(
+            q, v, J, R, t, self._use_arr, self._disc_k, self.lig_P_J, self.lig_P_K6, self.lig_l0,
+            self.lig_curves.eps, self.lig_curves.F, self._lig_par, self._law, self._contacts,
+            self._geo, self._given, load_row, tangent, self._lig_out, self._fac_out)
+
+    def _coal_contacts(self, R, t, R5s, p5s, gaps, precise):
+        """Fill the per-facet contact rows from coal (and the hyperellipsoid refinement)."""
+        if not self._use["facets"]:
+            return
+        contacts, given = self._contacts, self._given
+        cylinder = self.facet_model == "cylinder"
+        for k, pair in enumerate(self.facet_pairs):
+            row = contacts[k]
+            # a plane proves the cylinders apart: no need to ask coal
+            raw = None if cylinder and gaps[k] > 0.0 else pair.coal_contact(R, t, R5s[k], p5s[k], precise)
+            if raw is None:
+                row[kernels.C_MODE] = kernels.MODE_NONE
+                continue
+            depth, normal, w5, _, R5, p5 = raw
+            if cylinder:
+                row[kernels.C_MODE] = kernels.MODE_CYLINDER
+                row[kernels.C_DEPTH] = depth
+                row[kernels.C_N:kernels.C_N + 3] = normal
+                row[kernels.C_W5:kernels.C_W5 + 3] = w5
+                continue
+            g = pair.refine_hyperellipsoid(R5, p5, normal, 0.0)
+            if g is None:
+                row[kernels.C_MODE] = kernels.MODE_NONE
+                continue
+            row[kernels.C_MODE] = kernels.MODE_GIVEN
+            row[kernels.C_DEPTH] = g.depth
+            row[kernels.C_N:kernels.C_N + 3] = g.normal
+            row[kernels.C_W5:kernels.C_W5 + 3] = g.witness_C5
+            given[k, 0:3], given[k, 3:6] = g.normal, g.point
+            given[k, 6:24], given[k, 24:42] = g.dpoint.ravel(), g.dnormal.ravel()
+
+    def facet_contacts(self, ev: Evaluation) -> list[tuple[str, ContactGeometry | None, float]]:
+        """Full contact geometry (state, point, depth) of each facet at an evaluation."""
+        return [(pair.side, pair.contact(ev.R_J, ev.p_J) if ev.facet_force[k] > 0.0 else None,
+                 float(ev.facet_force[k])) for k, pair in enumerate(self.facet_pairs)]
+
     def wrench(self, R_K6_K5: np.ndarray, p_K6_K5: np.ndarray,
-               twist: np.ndarray | None = None) -> np.ndarray:
+               twist: np.ndarray | None = None, precise: bool = False) -> np.ndarray:
         """Wrench the tissues exert on C5 at a relative pose and velocity (HIL hot path).
 
         R_K6_K5, p_K6_K5 [m]: pose of K5 in K6; twist: [v (K5 origin), omega] in K6
         axes [m/s, rad/s]. Returns [F (N), M (Nm)] about the K5 origin, K6 axes.
+        coal answers at 1e-8 m (``precise``: 1e-10 m, as the statics).
         """
-        q = self.q_from_pose(R_K6_K5, p_K6_K5)
-        if twist is None:
-            ev = self.evaluate(q)
-        else:
-            pin.computeJointJacobians(self.model, self.data, q)
-            J = pin.getJointJacobian(self.model, self.data, self.jid, pin.ReferenceFrame.WORLD)
-            om = twist[3:]
-            V0 = np.concatenate([twist[:3] + cross(p_K6_K5, om), om])
-            ev = self.evaluate(q, np.linalg.solve(J, V0))
-        w0 = np.linalg.solve(ev.J.T, ev.tau)
-        return np.concatenate([w0[:3], w0[3:] - cross(p_K6_K5, w0[:3])])
+        R, t, q, R5s, p5s, gaps = kernels.pose_and_facets(R_K6_K5, p_K6_K5, self.R0, self.p_J_K5,
+                                                          self.p_D0, self._geo)
+        pin.computeJointJacobians(self.model, self.data, q)
+        J = pin.getJointJacobian(self.model, self.data, self.jid, pin.ReferenceFrame.WORLD)
+        self._coal_contacts(R, t, R5s, p5s, gaps, precise)
+        return kernels.hil_wrench(
+            self._zero6 if twist is None else twist, twist is not None, p_K6_K5, q, J, R, t,
+            self._use_arr, self._disc_k, self.lig_P_J, self.lig_P_K6, self.lig_l0,
+            self.lig_curves.eps, self.lig_curves.F, self._lig_par, self._law, self._contacts,
+            self._geo, self._given, self._no_load, self._lig_out, self._fac_out)
 
     def elastic_energy(self, q: np.ndarray) -> float:
         """Elastic potential of disc springs, ligaments and facets [J] (for gradient checks).
 
         Exists where each element's force derives from a potential: the disc
         and ligament curves integrate piecewise; the facet law of eq. 2.5
-        integrates in u (exactly conservative for the hyperellipsoid variant
-        and for the cylinder variant without blending).
+        integrates in u, which makes the hyperellipsoid facets conservative
+        (their force acts along the common normal through both witnesses); the
+        blended cylinder facets are not (the point moves by eq. 2.6).
         """
         ev = self.evaluate(q)
         E = 0.0
@@ -330,7 +334,8 @@ class Segment:
         if self._use["ligaments"]:
             E += float(np.sum(self.lig_l0 * _ligament_energy_per_l0(ev.ligament_strain, self.lig_curves)))
         if self._use["facets"]:
-            E += sum(el.contact_energy(g.depth, self.params.contact) for _, g, _ in ev.facets if g)
+            E += sum(el.contact_energy(g.depth, self.params.contact)
+                     for _, g, _ in self.facet_contacts(ev) if g)
         return E
 
 
@@ -342,44 +347,3 @@ def _ligament_energy_per_l0(eps: np.ndarray, curves: el.LigamentCurves) -> np.nd
             xs = np.append(curves.eps[i][curves.eps[i] < e], e)
             out[i] = np.trapezoid(np.interp(xs, curves.eps[i], curves.F[i]), xs)  # plateau past C
     return out
-
-
-def _point_force_derivative(p: np.ndarray, f: np.ndarray, A: np.ndarray,
-                            w_point: np.ndarray) -> np.ndarray:
-    """d(wrench about origin)/d(spatial displacement of C5) for a force f at point p.
-
-    f changes as df = A dx(w_point), dx(x) = [I, -[x]x] delta the motion of a
-    material point of C5; the arm moves with p: d(p x f) = -[f]x dp + [p]x df.
-    """
-    Pw = np.hstack([np.eye(3), -skew(w_point)])
-    Pp = np.hstack([np.eye(3), -skew(p)])
-    top = A @ Pw
-    return np.vstack([top, -skew(f) @ Pp + skew(p) @ top])
-
-
-def _facet_force_derivative(g: ContactGeometry, f: np.ndarray, F: float, k: float) -> np.ndarray:
-    """d(wrench)/d(delta) of a facet force f = F(u) n at the contact point.
-
-    The depth rate is the normal velocity of C5's witness point (envelope
-    theorem). Where the geometry supplies the motion of normal and point
-    (hyperellipsoids) they are used; otherwise the normal is held and the point
-    moves rigidly with C5 (cylinders: the blending migration is left out).
-    """
-    n = g.normal
-    nu = g.depth_normal if g.depth_normal is not None else n
-    du = -nu @ np.hstack([np.eye(3), -skew(g.witness_C5)])
-    top = k * np.outer(n, du)
-    if g.dnormal is not None:
-        top = top + F * g.dnormal
-    dp = g.dpoint if g.dpoint is not None else np.hstack([np.eye(3), -skew(g.point)])
-    return np.vstack([top, -skew(f) @ dp + skew(g.point) @ top])
-
-
-def _jacobian_derivative_term(J: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """G_ij = w . (J_j x J_i) for j < i: d(J_i^T w)/dq_j of a serial chain at fixed w."""
-    Jv, Jw = J[:3].T, J[3:].T  # (6, 3): column k -> joint k
-    # motion cross product J_j x J_i = [w_j x v_i + v_j x w_i ; w_j x w_i]
-    lin = np.cross(Jw[None, :, :], Jv[:, None, :]) + np.cross(Jv[None, :, :], Jw[:, None, :])
-    ang = np.cross(Jw[None, :, :], Jw[:, None, :])
-    G = lin @ w[:3] + ang @ w[3:]  # [i, j]
-    return np.tril(G, k=-1)

@@ -142,7 +142,7 @@ def element_report(segment: Segment, eq: Equilibrium) -> dict[str, Any]:
         out[name] = {"force_N": float(ev.ligament_force[i]), "strain": float(ev.ligament_strain[i]),
                      "length_mm": float(ev.ligament_length[i] * 1e3),
                      "failed": bool(ev.ligament_failed[i])}
-    for side, g, F in ev.facets:
+    for side, g, F in segment.facet_contacts(ev):
         out[f"facet_{side}"] = {
             "force_N": float(F), "state": g.state if g else "separated",
             "penetration_mm": float(g.depth * 1e3) if g else 0.0,
