@@ -179,29 +179,54 @@ def cylinder_contact(R, t, geo, normal, C, tangent=True):
 # ----------------------------------------------------------------- assembly
 
 @njit(cache=True)
+def _matmul3(A, B, out, sign):
+    """out += sign * A @ B for 3x3 blocks (explicit loops: no BLAS call, no temporaries)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] += sign * (A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j])
+
+
+@njit(cache=True)
 def add_point_force(w, D, p, f, A, wp, tangent):
     """Add a force f at point p to the wrench w; with ``tangent`` its derivative to D.
 
-    f changes as df = A dx(wp) (dx: motion of the material point wp of C5); the
-    arm moves with p: d(p x f) = -[f]x dp + [p]x df.
+    f changes as df = A dx(wp) (dx = [I, -[wp]x] delta: motion of the material
+    point wp of C5); the arm moves with p: d(p x f) = -[f]x dp + [p]x df. In
+    3x3 blocks: D += [[A, -A [wp]x], [[p]x A - [f]x, [f]x [p]x - [p]x A [wp]x]].
     """
     w[:3] += f
     w[3:] += cross(p, f)
     if tangent:
-        top = A @ point_map(wp)
-        D[:3] += top
-        D[3:] += -skew(f) @ point_map(p) + skew(p) @ top
+        Sw, Sp, Sf = skew(wp), skew(p), skew(f)
+        ASw = np.zeros((3, 3))
+        _matmul3(A, Sw, ASw, 1.0)
+        D[:3, :3] += A
+        D[:3, 3:] -= ASw
+        _matmul3(Sp, A, D[3:, :3], 1.0)
+        D[3:, :3] -= Sf
+        _matmul3(Sf, Sp, D[3:, 3:], 1.0)
+        _matmul3(Sp, ASw, D[3:, 3:], -1.0)
 
 
 @njit(cache=True)
 def jacobian_derivative_term(J, w):
-    """G_ij = w . (J_j x J_i) for j < i: d(J_i^T w)/dq_j of a serial chain at fixed w."""
+    """G_ij = w . (J_j x J_i) for j < i: d(J_i^T w)/dq_j of a serial chain at fixed w.
+
+    J_j x J_i = [w_j x v_i + v_j x w_i ; w_j x w_i] (motion cross product).
+    """
     G = np.zeros((6, 6))
+    f0, f1, f2, n0, n1, n2 = w[0], w[1], w[2], w[3], w[4], w[5]
     for i in range(6):
-        vi, wi = J[:3, i], J[3:, i]
+        vi0, vi1, vi2, wi0, wi1, wi2 = J[0, i], J[1, i], J[2, i], J[3, i], J[4, i], J[5, i]
         for j in range(i):
-            vj, wj = J[:3, j], J[3:, j]
-            G[i, j] = w[:3] @ (cross(wj, vi) + cross(vj, wi)) + w[3:] @ cross(wj, wi)
+            vj0, vj1, vj2, wj0, wj1, wj2 = J[0, j], J[1, j], J[2, j], J[3, j], J[4, j], J[5, j]
+            l0 = wj1 * vi2 - wj2 * vi1 + vj1 * wi2 - vj2 * wi1
+            l1 = wj2 * vi0 - wj0 * vi2 + vj2 * wi0 - vj0 * wi2
+            l2 = wj0 * vi1 - wj1 * vi0 + vj0 * wi1 - vj1 * wi0
+            a0 = wj1 * wi2 - wj2 * wi1
+            a1 = wj2 * wi0 - wj0 * wi2
+            a2 = wj0 * wi1 - wj1 * wi0
+            G[i, j] = f0 * l0 + f1 * l1 + f2 * l2 + n0 * a0 + n1 * a1 + n2 * a2
     return G
 
 
@@ -298,7 +323,11 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
                 du = -(nu @ point_map(w5))
                 top = kc * np.outer(n, du) + F * dnormal
                 D[:3] += top
-                D[3:] += -skew(f) @ dpoint + skew(point) @ top
+                Sf, Sp = skew(f), skew(point)
+                for i in range(3):
+                    for j in range(6):
+                        D[3 + i, j] += (-(Sf[i, 0] * dpoint[0, j] + Sf[i, 1] * dpoint[1, j] + Sf[i, 2] * dpoint[2, j])
+                                        + Sp[i, 0] * top[0, j] + Sp[i, 1] * top[1, j] + Sp[i, 2] * top[2, j])
     if load[0] > 0.5:
         pL = R @ load[7:10] + t
         add_point_force(w, D, pL, load[1:4], np.zeros((3, 3)), pL, tangent)
@@ -306,7 +335,7 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
         scale += math.sqrt(load[1:4] @ load[1:4]) + math.sqrt(load[4:7] @ load[4:7]) / 0.01
     tau += J.T @ w
     if tangent:
-        K += -(J.T @ D @ J) - jacobian_derivative_term(J, w)
+        K += -(J.T @ (D @ J)) - jacobian_derivative_term(J, w)
     return tau, K, w, scale
 
 

@@ -88,6 +88,11 @@ class ExternalLoad:
     moment: np.ndarray
     point_J: np.ndarray
 
+    @property
+    def row(self) -> np.ndarray:
+        """The load as the compiled assembly takes it: (1, F, M, point_J)."""
+        return np.concatenate([[1.0], self.force, self.moment, self.point_J])
+
     def scaled(self, lam: float) -> "ExternalLoad":
         return ExternalLoad(lam * self.force, lam * self.moment, self.point_J)
 
@@ -248,6 +253,18 @@ class Segment:
                           facet_force=self._fac_out[:, kernels.O_F].copy(),
                           force_scale=scale)
 
+    def static_residual(self, q: np.ndarray, load_row: np.ndarray, tangent: bool = True):
+        """(tau, K, force scale) at rest at q under a load row (:attr:`ExternalLoad.row`).
+
+        The lean path of the Newton solver: no :class:`Evaluation` is built.
+        """
+        model, data = self.model, self.data
+        pin.computeJointJacobians(model, data, q)
+        M = data.oMi[self.jid]
+        J = pin.getJointJacobian(model, data, self.jid, pin.ReferenceFrame.WORLD)
+        tau, K, _, scale = self._forces(q, self._zero6, J, M.rotation, M.translation, tangent, load_row)
+        return tau, K, scale
+
     def _tau_disc(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         if not self._use["disc"]:
             return np.zeros(6)
@@ -256,8 +273,7 @@ class Segment:
     def _forces(self, q, v, J, R, t, tangent, load, precise=True):
         """coal contacts, then the compiled assembly (kernels.tissue_forces)."""
         self._coal_contacts(R, t, *kernels.facet_poses(R, t, self._geo), precise)
-        load_row = self._no_load if load is None else \
-            np.concatenate([[1.0], load.force, load.moment, load.point_J])
+        load_row = self._no_load if load is None else (load if isinstance(load, np.ndarray) else load.row)
         return kernels.tissue_forces(
             q, v, J, R, t, self._use_arr, self._disc_k, self.lig_P_J, self.lig_P_K6, self.lig_l0,
             self.lig_curves.eps, self.lig_curves.F, self._lig_par, self._law, self._contacts,

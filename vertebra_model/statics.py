@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -37,15 +38,20 @@ def relative_residual(ev: Evaluation) -> float:
 
 @dataclass
 class Equilibrium:
-    """A converged static equilibrium: q, its evaluation, iterations and residual."""
+    """A converged static equilibrium: q, iterations and residual; its evaluation on demand."""
 
+    segment: Segment
     q: np.ndarray
-    evaluation: Evaluation
     load: ExternalLoad
     iterations: int
     load_steps: int
     residual: float          # relative, see relative_residual
     residual_abs: np.ndarray  # r [N x3, Nm x3]
+
+    @cached_property
+    def evaluation(self) -> Evaluation:
+        """Element forces, tangent and kinematics at the equilibrium."""
+        return self.segment.evaluate(self.q, tangent=True, load=self.load)
 
 
 def _check_range(q: np.ndarray, load: ExternalLoad) -> None:
@@ -61,33 +67,39 @@ def _check_range(q: np.ndarray, load: ExternalLoad) -> None:
 
 
 def newton(segment: Segment, load: ExternalLoad, q0: np.ndarray, tol: float = RESIDUAL_TOL,
-           max_iter: int = 40) -> tuple[np.ndarray, Evaluation, int, bool]:
-    """Damped Newton-Raphson from q0; returns (q, evaluation, iterations, converged)."""
+           max_iter: int = 40) -> tuple[np.ndarray, int, bool, np.ndarray, float]:
+    """Damped Newton-Raphson from q0.
+
+    Returns (q, iterations, converged, residual r [N, Nm], relative residual).
+    """
+    row = load.row
     q = q0.copy()
-    ev = segment.evaluate(q, tangent=True, load=load)
+    tau, K, scale = segment.static_residual(q, row)
+    s = _scaled(tau)
+    merit = float(s @ s)
+    converged, it = False, 0
     for it in range(max_iter + 1):
-        r = ev.tau
-        rel = relative_residual(ev)
-        if rel < tol:
-            return q, ev, it, True
+        if math.sqrt(merit) < tol * max(scale, 1e-12):
+            converged = True
+            break
         if it == max_iter:
             break
         try:
-            dq = np.linalg.solve(ev.stiffness, r)
+            dq = np.linalg.solve(K, tau)
         except np.linalg.LinAlgError:
-            return q, ev, it, False
-        merit = float(_scaled(r) @ _scaled(r))
+            break
         alpha = 1.0
         while True:
             q_try = q + alpha * dq
             _check_range(q_try, load)
-            ev_try = segment.evaluate(q_try, tangent=True, load=load)
-            s = _scaled(ev_try.tau)
-            if s @ s <= (1.0 - 1e-4 * alpha) * merit or alpha < 1.0 / 64:
+            tau_t, K_t, scale_t = segment.static_residual(q_try, row)
+            s = _scaled(tau_t)
+            merit_t = float(s @ s)
+            if merit_t <= (1.0 - 1e-4 * alpha) * merit or alpha < 1.0 / 64:
                 break
             alpha *= 0.5
-        q, ev = q_try, ev_try
-    return q, ev, max_iter, False
+        q, tau, K, scale, merit = q_try, tau_t, K_t, scale_t, merit_t
+    return q, it, converged, tau, math.sqrt(merit) / max(scale, 1e-12)
 
 
 def solve_equilibrium(segment: Segment, load: ExternalLoad, q0: np.ndarray | None = None,
@@ -107,7 +119,7 @@ def solve_equilibrium(segment: Segment, load: ExternalLoad, q0: np.ndarray | Non
     q_lam = q
     while lam < 1.0:
         target = min(1.0, lam + step)
-        q_new, ev, it, ok = newton(segment, load.scaled(target), q_lam, tol)
+        q_new, it, ok, r, rel = newton(segment, load.scaled(target), q_lam, tol)
         total_it += it
         steps += 1
         if ok:
@@ -119,9 +131,9 @@ def solve_equilibrium(segment: Segment, load: ExternalLoad, q0: np.ndarray | Non
             raise SolverError(
                 f"equilibrium not found for F={load.force.tolist()} N, M={load.moment.tolist()} Nm "
                 f"from q0={q_start.tolist()}: stuck at {lam:.3g} of the load after {steps} load "
-                f"steps, relative residual {relative_residual(ev):.2e}")
-    return Equilibrium(q=q_lam, evaluation=ev, load=load, iterations=total_it, load_steps=steps,
-                       residual=relative_residual(ev), residual_abs=ev.tau.copy())
+                f"steps, relative residual {rel:.2e}")
+    return Equilibrium(segment=segment, q=q_lam, load=load, iterations=total_it, load_steps=steps,
+                       residual=rel, residual_abs=r.copy())
 
 
 def load_curve(segment: Segment, base: ExternalLoad, increment: ExternalLoad, n_steps: int = 10,
