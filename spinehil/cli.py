@@ -93,6 +93,10 @@ def cmd_validate(args) -> int:
     calibrated = {fm: validate(Segment(calibrated_params(), facets=fm)) for fm in variants}
     for fm in variants:
         print(format_table(results[fm]))
+        un = results[fm]["unloaded_equilibrium"]
+        print("unloaded equilibrium (no load; the neutral pose of Table 2.3 is not one, item 9): "
+              + ", ".join(f"{k} = {v:+.3f}" for k, v in un["pose"].items())
+              + f"; facets {un['elements']['facet_left']['force_N']:.1f} N each side")
         print()
     print("Calibrated open points (tuned on the force cases AS/PS/LS/TNS/CMP only; "
           f"values {calib['values']}):")

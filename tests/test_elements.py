@@ -87,3 +87,18 @@ def test_blending_eq_2_6():
             dm[j] = h
             num = (el.blend_offset(m + dm, r, C)[0] - el.blend_offset(m - dm, r, C)[0]) / (2 * h)
             assert num == pytest.approx(doff[:, j], rel=1e-4, abs=1e-9)
+
+
+def test_ligament_toe_is_c1_and_small(params):
+    toe = params.toe_strain
+    assert toe == pytest.approx(1e-4)
+    exact = el.LigamentCurves(params.ligaments)
+    smooth = el.LigamentCurves(params.ligaments, toe)
+    eps = np.full(6, toe)
+    below = smooth.elastic(eps - 1e-12)
+    above = smooth.elastic(eps + 1e-12)
+    assert below[0] == pytest.approx(above[0], abs=1e-9)
+    assert below[1] == pytest.approx(above[1], rel=1e-6)      # slope continuous
+    eps = np.full(6, 0.05)
+    shift = exact.elastic(eps)[0] - smooth.elastic(eps)[0]
+    assert np.all(shift > 0) and np.all(shift < 0.02)          # < 0.02 N everywhere above the toe

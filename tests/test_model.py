@@ -90,3 +90,12 @@ def test_elements_switch_removes_disc(params):
     seg = Segment(params, elements=("ligaments", "facets"))
     ev = seg.evaluate(QS[0])
     assert np.all(ev.tau_disc == 0.0)
+
+
+def test_wrench_rejects_non_finite_input(segment):
+    from spinehil.errors import InputError
+    R, p = segment.pose_from_q(np.zeros(6))
+    with pytest.raises(InputError, match="non-finite"):
+        segment.wrench(R, p + np.array([np.nan, 0, 0]))
+    with pytest.raises(InputError, match="non-finite"):
+        segment.wrench(R, p, np.array([0, 0, np.inf, 0, 0, 0]))

@@ -50,16 +50,18 @@ class LigamentCurves:
 
     Points (0, 0), A, B, C = (eps_max, F_max); past C the ligament has failed and
     its elastic force stays at F_max (plateau, zero stiffness): the decision of
-    ARCHITECTURE.md item 3, flagged by :meth:`elastic`.
+    ARCHITECTURE.md item 3, flagged by :meth:`elastic`. ``toe``: strain of the
+    quadratic toe that makes the slack/taut transition C1 (0: none).
     """
 
-    def __init__(self, ligaments: tuple[LigamentParams, ...]):
+    def __init__(self, ligaments: tuple[LigamentParams, ...], toe: float = 0.0):
         self.eps = np.array([[0.0, g.eps_A, g.eps_B, g.eps_max] for g in ligaments])
         self.F = np.array([[0.0, g.F_A, g.F_B, g.F_max] for g in ligaments])
+        self.toe = toe
 
     def elastic(self, eps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Elastic force F_el(eps) [N], dF_el/deps [N] and a failed flag (eps >= eps_max)."""
-        out = [kernels.ligament_elastic(float(e), self.eps[i], self.F[i]) for i, e in enumerate(eps)]
+        out = [kernels.ligament_elastic(float(e), self.eps[i], self.F[i], self.toe) for i, e in enumerate(eps)]
         F, dF, failed = (np.array(x) for x in zip(*out))
         return F, dF, failed.astype(bool)
 
@@ -76,7 +78,7 @@ def ligament_force(eps: np.ndarray, length_rate: np.ndarray, l0: np.ndarray,
     tension [N], dF/dl [N/m] of the elastic part, and the failed flag.
     """
     out = [kernels.ligament_tension(float(e), float(r), float(l), curves.eps[i], curves.F[i],
-                                    b_l, convention == "strain_rate")
+                                    curves.toe, b_l, convention == "strain_rate")
            for i, (e, r, l) in enumerate(zip(eps, length_rate, l0))]
     F, dF, failed = (np.array(x) for x in zip(*out))
     return F, dF, failed.astype(bool)

@@ -191,82 +191,91 @@ class FacetPair:
                                self._state(depth, sin_alpha, w5, w6, p5, R5),
                                dnormal=dnormal, dpoint=dpoint, depth_normal=normal)
 
-    def _support(self, R: np.ndarray, centre: np.ndarray, axes: np.ndarray,
-                 d: np.ndarray, hessian: bool = False):
+    def _support(self, R: np.ndarray, centre: np.ndarray, axes: np.ndarray, d: np.ndarray):
         """Support point and support function of a hyperellipsoid (eq. 2.2) in direction d.
 
         h(d) = (sum |a_i d_i|^p)^(1/p), p = n/(n-1), in the body frame; the
-        support point is its gradient, and with ``hessian`` also its Hessian
-        (world axes), the derivative of the support point by the direction.
+        support point is its gradient. Used for the starting guess only.
         """
         p = self.p_support
         dl = R.T @ d
         ad = np.maximum(np.abs(axes * dl), 1e-15)
         h = float((ad ** p).sum() ** (1.0 / p))
-        g = axes * np.sign(dl) * ad ** (p - 1.0)
-        s_local = g * h ** (1.0 - p)
-        if not hessian:
-            return centre + R @ s_local, h + float(centre @ d)
-        H = (p - 1.0) * h ** (1.0 - p) * (np.diag(axes ** 2 * ad ** (p - 2.0)) - np.outer(g, g) / h ** p)
-        return centre + R @ s_local, h + float(centre @ d), R @ H @ R.T
+        s_local = axes * np.sign(dl) * ad ** (p - 1.0) * h ** (1.0 - p)
+        return centre + R @ s_local, h + float(centre @ d)
 
-    def _overlap_on_sphere(self, R5: np.ndarray, p5: np.ndarray):
-        """o(n), its tangent gradient and Hessian, support points and Hessians at unit n."""
-        def evaluate(n):
-            w6, H6, S6 = self._support(self.R_K6_C6, self.p_K6_C6, self.axes6, n, hessian=True)
-            w5, H5, S5 = self._support(R5, p5, self.axes5, -n, hessian=True)
-            depth = H6 + H5
-            T = _tangent_basis(n)
-            grad = T.T @ (w6 - w5)
-            hess = T.T @ (S5 + S6) @ T - depth * np.eye(2)
-            return depth, grad, hess, w5, w6, S5, S6, T
-        return evaluate
+    def _surface(self, R: np.ndarray, centre: np.ndarray, axes: np.ndarray, face: float,
+                 xi: np.ndarray):
+        """A hyperellipsoid's face point and normal parametrised by the local (x, y) of the point.
+
+        z = face c (1 - (x/a)^4 - (y/b)^4)^(1/4); the outward normal is along
+        the gradient (x^3/a^4, y^3/b^4, z^3/c^4), smooth in (x, y), unlike the
+        support point as a function of the normal, which has cube-root cusps
+        where a component of the normal vanishes (as the common normal of two
+        flat facets nearly does). Returns world point, unit normal and their
+        derivatives (3, 2) by (x, y).
+        """
+        a, b, c = axes
+        x, y = xi
+        r = 1.0 - (x / a) ** 4 - (y / b) ** 4
+        if r <= 1e-12:
+            raise ArithmeticError(f"{self.side} hyperellipsoid contact point left the facet face")
+        z = face * c * r ** 0.25
+        dz = -np.array([x ** 3 / a ** 4, y ** 3 / b ** 4]) * c ** 4 / z ** 3
+        m = np.array([x ** 3 / a ** 4, y ** 3 / b ** 4, z ** 3 / c ** 4])
+        dm = np.array([[3 * x * x / a ** 4, 0.0], [0.0, 3 * y * y / b ** 4], 3 * z * z / c ** 4 * dz])
+        nm = np.sqrt(m @ m)
+        mh = m / nm
+        point = centre + R @ np.array([x, y, z])
+        dpoint = R @ np.array([[1.0, 0.0], [0.0, 1.0], dz])
+        return point, R @ mh, dpoint, R @ ((np.eye(3) - np.outer(mh, mh)) @ dm / nm)
 
     def refine_hyperellipsoid(self, R5, p5, n_coal, sin_alpha) -> ContactGeometry | None:
         """Penetration of two hyperellipsoids (thesis 2.2.2, eq. 2.2).
 
-        The depth is the minimum over unit n of the overlap o(n) = H6(n) + H5(-n)
-        (H: support functions); at the minimum d = s6(n) - s5(-n) is parallel to
-        n, so the support points have antiparallel normals and o is the distance
-        between their tangent planes. Newton on the sphere with the analytic
-        support Hessians S, warm-started from coal's normal: the tangent
-        Hessian of o is T^T (S5 + S6) T - o I.
+        The contact is the pair of face points x6, x5 with antiparallel normals
+        (n5 = -n6) joined by a line along n6; the depth u = n6 . (x6 - x5) is the
+        distance between their tangent planes (the minimum translation distance).
+        Newton on the four local face coordinates (:meth:`_surface`), started at
+        the support points in coal's normal: T^T (n5 + n6) = 0, T^T (x6 - x5) = 0
+        with T a tangent basis of n6 (T turns with n6: the -u N6 term).
         """
-        n = n_coal / np.linalg.norm(n_coal)
-        evaluate = self._overlap_on_sphere(R5, p5)
-        depth, grad, hess, w5, w6, S5, S6, T = evaluate(n)
+        n0 = n_coal / np.linalg.norm(n_coal)
+        s6, _ = self._support(self.R_K6_C6, self.p_K6_C6, self.axes6, n0)
+        s5, _ = self._support(R5, p5, self.axes5, -n0)
+        xi6 = (self.R_K6_C6.T @ (s6 - self.p_K6_C6))[:2]
+        xi5 = (R5.T @ (s5 - p5))[:2]
         for _ in range(_NEWTON_MAX_IT):
-            if np.abs(grad).max() < _TOLERANCE_M:
-                break
-            step = T @ np.linalg.solve(hess, grad)
-            scale = min(1.0, 0.2 / max(float(np.sqrt(step @ step)), 1e-300))  # <= ~11 deg a step
-            # backtracking by thirds: at the cusps of the support function (a
-            # direction component crossing zero, o ~ |x|^(4/3)) the full Newton
-            # step is 3x too long and 1/3 of it lands on the cusp
-            for _ in range(40):
-                n_try = n - scale * step
-                n_try /= np.sqrt(n_try @ n_try)
-                trial = evaluate(n_try)
-                if trial[0] <= depth:
-                    break
-                scale /= 3.0
-            moved = scale * float(np.sqrt(step @ step))
-            decrease = depth - trial[0]
-            n = n_try
-            depth, grad, hess, w5, w6, S5, S6, T = trial
-            if moved < 1e-12 or 0.0 <= decrease < 1e-17:
+            x6, n6, X6, N6 = self._surface(self.R_K6_C6, self.p_K6_C6, self.axes6, self.face6_sign, xi6)
+            x5, n5, X5, N5 = self._surface(R5, p5, self.axes5, self.face5_sign, xi5)
+            T = _tangent_basis(n6)
+            e = np.concatenate([T.T @ (n5 + n6), T.T @ (x6 - x5)])
+            # d(T^T) (x6 - x5) = -u T^T dn6 since x6 - x5 = u n6 at the solution
+            u = float(n6 @ (x6 - x5))
+            Jac = np.block([[T.T @ N6, T.T @ N5], [T.T @ (X6 - u * N6), -T.T @ X5]])
+            step = _solve(Jac, e)
+            step *= min(1.0, 0.1 * self.axes6[:2].min() / max(float(np.abs(step).max()), 1e-300))
+            xi6, xi5 = xi6 - step[:2], xi5 - step[2:]
+            if np.abs(step).max() < 1e-14:
                 break
         else:
-            raise ArithmeticError(f"{self.side} hyperellipsoid contact: normal did not converge")
+            raise ArithmeticError(f"{self.side} hyperellipsoid contact: no common normal found")
+        x6, n6, X6, N6 = self._surface(self.R_K6_C6, self.p_K6_C6, self.axes6, self.face6_sign, xi6)
+        x5, n5, X5, N5 = self._surface(R5, p5, self.axes5, self.face5_sign, xi5)
+        depth = float(n6 @ (x6 - x5))
         if depth <= 0.0:
             return None
-        # Linearisation of the optimum for a rigid displacement delta of C5:
-        # ds5 (fixed direction) = Q delta, (T^T (S5 + S6) T - u I) dn_t = T^T Q,
-        # dn = T dn_t, dpoint = ((S6 - S5) dn + Q) / 2.
-        Q = np.hstack([np.eye(3), -skew(w5) - S5 @ skew(n)])
-        dn = T @ np.linalg.solve(hess, T.T @ Q)
-        dpoint = 0.5 * ((S6 - S5) @ dn + Q)
-        return ContactGeometry(depth, n, w5, w6, 0.5 * (w5 + w6), sin_alpha, "contact",
+        # Linearisation for a rigid displacement delta of C5 (x5, n5 move with
+        # C5 at fixed xi5): Jac dxi = -de/ddelta; dn = N6 dxi6;
+        # dpoint = (X6 dxi6 + X5 dxi5 + [I, -[x5]x]) / 2.
+        T = _tangent_basis(n6)
+        Jac = np.block([[T.T @ N6, T.T @ N5], [T.T @ (X6 - depth * N6), -T.T @ X5]])
+        P5 = np.hstack([np.eye(3), -skew(x5)])
+        de = np.vstack([T.T @ np.hstack([np.zeros((3, 3)), -skew(n5)]), -T.T @ P5])
+        dxi = -_solve(Jac, de)
+        dn = N6 @ dxi[:2]
+        dpoint = 0.5 * (X6 @ dxi[:2] + X5 @ dxi[2:] + P5)
+        return ContactGeometry(depth, n6, x5, x6, 0.5 * (x5 + x6), sin_alpha, "contact",
                                dnormal=dn, dpoint=dpoint)
 
     def _state(self, depth, sin_alpha, w5, w6, p5, R5) -> str:
@@ -284,6 +293,15 @@ class FacetPair:
         if on_rim6:
             return "face-edge"
         return "edge-face"
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A x = b; the least-norm solution where A is singular (two flat apexes face to face:
+    a 4th-order surface has zero curvature there, so the common normal fixes no point)."""
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=1e-12)[0]
 
 
 def _tangent_basis(n: np.ndarray) -> np.ndarray:

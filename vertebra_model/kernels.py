@@ -73,21 +73,29 @@ def disc_force(q, v, k_pos, k_neg, b):
 
 
 @njit(cache=True)
-def ligament_elastic(eps, E, F):
-    """Chazal curve (Table 2.5): F_el, dF_el/deps, failed for one ligament (E, F: 4 points)."""
-    if eps < 0.0:
+def ligament_elastic(eps, E, F, toe):
+    """Chazal curve (Table 2.5): F_el, dF_el/deps, failed for one ligament (E, F: 4 points).
+
+    Slack below 0; a quadratic toe over [0, toe] joins the first segment C1
+    (which is shifted by slope * toe / 2); plateau at F_max past eps_max.
+    """
+    if eps <= 0.0:
         return 0.0, 0.0, False
+    s0 = (F[1] - F[0]) / (E[1] - E[0])
+    if eps < toe:
+        return 0.5 * s0 * eps * eps / toe, s0 * eps / toe, False
+    shift = 0.5 * s0 * toe
     if eps >= E[3]:
-        return F[3], 0.0, True                        # failed: plateau at F_max
+        return F[3] - shift, 0.0, True                # failed: plateau at F_max
     k = 0 if eps < E[1] else (1 if eps < E[2] else 2)
     slope = (F[k + 1] - F[k]) / (E[k + 1] - E[k])
-    return F[k] + slope * (eps - E[k]), slope, False
+    return F[k] + slope * (eps - E[k]) - shift, slope, False
 
 
 @njit(cache=True)
-def ligament_tension(eps, length_rate, l0, E, F, b_l, strain_rate):
+def ligament_tension(eps, length_rate, l0, E, F, toe, b_l, strain_rate):
     """Eq. 2.1: tension [N], dF/dl [N/m] (elastic part), failed flag; tension only."""
-    F_el, dF, failed = ligament_elastic(eps, E, F)
+    F_el, dF, failed = ligament_elastic(eps, E, F, toe)
     if eps < 0.0:
         return 0.0, 0.0, False
     rate = length_rate / l0 if strain_rate else length_rate
@@ -236,7 +244,7 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
     """Generalized force tau on C5 and tangent K = -d tau/dq (see Segment.evaluate).
 
     use: (disc, ligaments, facets) switches; disc_k: (3, 6) k_pos, k_neg, b;
-    lig_par: (b_l, strain_rate flag); law: (k_quad, u_t, k_lin, b_f, C);
+    lig_par: (b_l, strain_rate flag, toe strain); law: (k_quad, u_t, k_lin, b_f, C);
     contacts: per facet (mode, depth, coal normal, witness on C5); geo: per facet
     geometry rows; given: per facet (force_dir 3, point 3, dpoint 18, dnormal 18)
     for MODE_GIVEN; load: (flag, F 3, M 3, point in J 3). Writes ligament
@@ -272,7 +280,7 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
             eps = (length - lig_l0[i]) / lig_l0[i]
             rate = -(ux * (v0x + omy * pz - omz * py) + uy * (v0y + omz * px - omx * pz)
                      + uz * (v0z + omx * py - omy * px))
-            F, dF, failed = ligament_tension(eps, rate, lig_l0[i], lig_E[i], lig_F[i],
+            F, dF, failed = ligament_tension(eps, rate, lig_l0[i], lig_E[i], lig_F[i], lig_par[2],
                                              lig_par[0], lig_par[1] > 0.5)
             lig_out[i, 0], lig_out[i, 1], lig_out[i, 2] = length, eps, F
             lig_out[i, 3] = 1.0 if failed else 0.0

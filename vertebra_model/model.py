@@ -161,7 +161,7 @@ class Segment:
         self.lig_P_J = np.array([self.R0 @ g.p_K5 + self.p_J_K5 for g in p.ligaments])
         self.lig_P_K6 = np.array([g.p_K6 for g in p.ligaments])
         self.lig_l0 = np.array([g.l0 for g in p.ligaments])
-        self.lig_curves = el.LigamentCurves(p.ligaments)
+        self.lig_curves = el.LigamentCurves(p.ligaments, p.toe_strain)
         self.facet_pairs = [
             FacetPair(side, facets, b["C5"], b["C6"], self.R0 @ b["C5"].rotation,
                       self.R0 @ b["C5"].centre + self.p_J_K5, self.p_D0,
@@ -172,7 +172,8 @@ class Segment:
         # arrays for the compiled assembly, built once (kernels.tissue_forces)
         self._use_arr = np.array([self._use[e] for e in ELEMENTS])
         self._disc_k = el.disc_arrays(p.disc)
-        self._lig_par = np.array([p.b_l, 1.0 if p.ligament_damping_convention == "strain_rate" else 0.0])
+        self._lig_par = np.array([p.b_l, 1.0 if p.ligament_damping_convention == "strain_rate" else 0.0,
+                                  p.toe_strain])
         c = p.contact
         self._law = np.array([c.k_quadratic, c.u_transition, c.k_linear, c.b_f, c.blending_C])
         n_f = len(self.facet_pairs)
@@ -323,6 +324,9 @@ class Segment:
         axes [m/s, rad/s]. Returns [F (N), M (Nm)] about the K5 origin, K6 axes.
         coal answers at 1e-8 m (``precise``: 1e-10 m, as the statics).
         """
+        if not (math.isfinite(R_K6_K5.sum() + p_K6_K5.sum())
+                and (twist is None or math.isfinite(twist.sum()))):
+            raise InputError(f"wrench: non-finite pose or twist (p = {p_K6_K5}, twist = {twist})")
         R, t, q, R5s, p5s, gaps = kernels.pose_and_facets(R_K6_K5, p_K6_K5, self.R0, self.p_J_K5,
                                                           self.p_D0, self._geo)
         pin.computeJointJacobians(self.model, self.data, q)
@@ -359,7 +363,15 @@ def _ligament_energy_per_l0(eps: np.ndarray, curves: el.LigamentCurves) -> np.nd
     """Integral of F_el d(eps) from 0 to eps [N] per ligament (exact for the piecewise curve)."""
     out = np.zeros(len(eps))
     for i, e in enumerate(eps):
-        if e > 0.0:
-            xs = np.append(curves.eps[i][curves.eps[i] < e], e)
-            out[i] = np.trapezoid(np.interp(xs, curves.eps[i], curves.F[i]), xs)  # plateau past C
+        if e <= 0.0:
+            continue
+        toe = curves.toe
+        s0 = curves.F[i][1] / curves.eps[i][1]
+        if e <= toe:
+            out[i] = s0 * e ** 3 / (6.0 * toe)
+            continue
+        xs = np.append(curves.eps[i][(curves.eps[i] > toe) & (curves.eps[i] < e)], e)
+        xs = np.concatenate([[toe], xs])
+        F = np.interp(xs, curves.eps[i], curves.F[i]) - 0.5 * s0 * toe   # plateau past C
+        out[i] = s0 * toe ** 2 / 6.0 + np.trapezoid(F, xs)
     return out

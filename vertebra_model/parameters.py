@@ -50,8 +50,8 @@ _SCHEMA: dict[str, dict[str, Any]] = {
         "k_phiy_minus": "rotational_stiffness", "k_phiz": "rotational_stiffness",
         "b_r": "damping", "b_phi": "rotational_damping",
     },
-    "ligament_damping": {"b_l": "damping", "convention": ("elongation_rate", "strain_rate"),
-                         "past_failure": ("plateau",)},
+    "ligament_damping": {"b_l": "damping", "convention": ("elongation_rate", "strain_rate")},
+    "ligament_curve": {"past_failure": ("plateau",), "toe_strain": None},
     "facet_contact": {"k_quadratic": "quadratic_stiffness", "u_transition": "length",
                       "k_linear": "stiffness", "b_f": "damping", "blending_C": None,
                       "hyperellipsoid_order": None},
@@ -141,6 +141,7 @@ class SegmentParams:
     b_l: float
     ligament_damping_convention: str
     past_failure: str
+    toe_strain: float
     contact: FacetContactParams
     facets: dict[str, dict[str, FacetBody]] = field(default_factory=dict)
     path: str = ""
@@ -306,6 +307,8 @@ def load_params(name_or_path: str | Path = DEFAULT_SET,
         if lig.l0 <= 0:
             raise ParameterError(f"{where}: [ligaments.{n}] l0 must be positive")
         ligaments.append(lig)
+    if not 0.0 <= vals["ligament_curve"]["toe_strain"] < min(g.eps_A for g in ligaments):
+        raise ParameterError(f"{where}: [ligament_curve] toe_strain must lie in [0, eps_A)")
     for section in ("disc", "c5"):
         for k, v in vals[section].items():
             if k != "s_x" and v <= 0:
@@ -322,7 +325,8 @@ def load_params(name_or_path: str | Path = DEFAULT_SET,
         ligaments=tuple(ligaments),
         b_l=vals["ligament_damping"]["b_l"],
         ligament_damping_convention=vals["ligament_damping"]["convention"],
-        past_failure=vals["ligament_damping"]["past_failure"],
+        past_failure=vals["ligament_curve"]["past_failure"],
+        toe_strain=vals["ligament_curve"]["toe_strain"],
         contact=FacetContactParams(**vals["facet_contact"]),
         facets={s: {b: FacetBody(**vals[f"facets.{s}.{b}"]) for b in ("C5", "C6")} for s in SIDES},
         path=where,
