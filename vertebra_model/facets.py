@@ -129,6 +129,7 @@ class FacetPair:
             self.request_fast.security_margin = _HULL_MARGIN_M
             self.axes5 = np.array([body5.a, body5.b, body5.c])
             self.axes6 = np.array([body6.a, body6.b, body6.c])
+            self.order = order
             self.p_support = order / (order - 1.0)
         self.collide = coal.ComputeCollision(self.shape5, self.shape6)
         self.tf5 = coal.Transform3s()
@@ -208,8 +209,8 @@ class FacetPair:
                  xi: np.ndarray):
         """A hyperellipsoid's face point and normal parametrised by the local (x, y) of the point.
 
-        z = face c (1 - (x/a)^4 - (y/b)^4)^(1/4); the outward normal is along
-        the gradient (x^3/a^4, y^3/b^4, z^3/c^4), smooth in (x, y), unlike the
+        z = face c (1 - |x/a|^n - |y/b|^n)^(1/n); the outward normal is along
+        the gradient (x^(n-1)/a^n, ...), smooth in (x, y), unlike the
         support point as a function of the normal, which has cube-root cusps
         where a component of the normal vanishes (as the common normal of two
         flat facets nearly does). Returns world point, unit normal and their
@@ -217,13 +218,21 @@ class FacetPair:
         """
         a, b, c = axes
         x, y = xi
-        r = 1.0 - (x / a) ** 4 - (y / b) ** 4
+        k = self.order
+        r = 1.0 - abs(x / a) ** k - abs(y / b) ** k
         if r <= 1e-12:
             raise ArithmeticError(f"{self.side} hyperellipsoid contact point left the facet face")
-        z = face * c * r ** 0.25
-        dz = -np.array([x ** 3 / a ** 4, y ** 3 / b ** 4]) * c ** 4 / z ** 3
-        m = np.array([x ** 3 / a ** 4, y ** 3 / b ** 4, z ** 3 / c ** 4])
-        dm = np.array([[3 * x * x / a ** 4, 0.0], [0.0, 3 * y * y / b ** 4], 3 * z * z / c ** 4 * dz])
+        z = face * c * r ** (1.0 / k)
+
+        def g(t, s):   # d/dt of |t/s|^k / k: the gradient component
+            return np.sign(t) * abs(t) ** (k - 1) / s ** k
+
+        def dg(t, s):
+            return (k - 1) * abs(t) ** (k - 2) / s ** k
+
+        m = np.array([g(x, a), g(y, b), g(z, c)])
+        dz = -np.array([m[0], m[1]]) / m[2]
+        dm = np.array([[dg(x, a), 0.0], [0.0, dg(y, b)], dg(z, c) * dz])
         nm = np.sqrt(m @ m)
         mh = m / nm
         point = centre + R @ np.array([x, y, z])
