@@ -23,24 +23,27 @@ def test_coal_penetration_matches_eq_2_4():
 
     They agree over the inclinations the segment reaches (a few degrees); at
     larger ones coal's minimum translation distance is the smaller (checked below).
+    The model then uses eq. 2.4 itself, which is smooth where coal's EPA on the
+    curved rim is not (jumps of ~1e-9 m between polytope facets).
     """
     for alpha_deg, gap, y in [(2.0, -0.05e-3, 0.5e-3), (5.0, 0.2e-3, 1e-3), (3.0, 0.1e-3, 0.5e-3), (1.0, -0.1e-3, 0.0)]:
         R5 = rot_x(np.radians(alpha_deg))
         p5 = np.array([0.0, y, 2 * H + gap])
         pair = pair_at(R5, p5)
-        g = pair.contact(np.eye(3), np.zeros(3))
+        depth, normal, *_ = pair.coal_contact(np.eye(3), np.zeros(3))
         c1 = p5 - H * R5[:, 2]              # C5's lower face centre
         a1 = -R5[:, 2]
         u = edge_face_penetration(c1, a1, 6e-3, np.array([0, 0, H]), np.array([0, 0, 1.0]))
         assert u > 0
-        assert g is not None
-        assert g.depth == pytest.approx(u, abs=1e-8), alpha_deg
-        assert g.normal == pytest.approx(np.array([0, 0, 1.0]), abs=1e-9)
+        assert depth == pytest.approx(u, abs=1e-8), alpha_deg          # coal
+        assert normal == pytest.approx(np.array([0, 0, 1.0]), abs=1e-8)
+        g = pair.contact(np.eye(3), np.zeros(3))
+        assert g.depth == pytest.approx(u, abs=1e-12)                   # the model uses eq. 2.4
     R5 = rot_x(np.radians(10.0))
     p5 = np.array([0.0, 0.0, 2 * H + 0.8e-3])
-    g = pair_at(R5, p5).contact(np.eye(3), np.zeros(3))
+    depth = pair_at(R5, p5).coal_contact(np.eye(3), np.zeros(3))[0]
     u = edge_face_penetration(p5 - H * R5[:, 2], -R5[:, 2], 6e-3, np.array([0, 0, H]), np.array([0, 0, 1.0]))
-    assert 0.0 < g.depth <= u
+    assert 0.0 < depth <= u
 
 
 def test_four_situations_of_figure_2_13():

@@ -186,11 +186,13 @@ class FacetPair:
             a6 = self.face6_sign * self.R_K6_C6[:, 2]
             sin_alpha = float(np.sqrt(cross(a5, a6) @ cross(a5, a6)))
             return self.refine_hyperellipsoid(R5, p5, normal, sin_alpha)
-        force_dir, point, dpoint, dnormal, sin_alpha = kernels.cylinder_contact(
-            R_J, p_J, self.geo, normal, self.blending_C)
-        return ContactGeometry(depth, force_dir, w5, w6, point, sin_alpha,
+        force_dir, point, dpoint, dnormal, sin_alpha, u, nu, w = kernels.cylinder_contact(
+            R_J, p_J, self.geo, np.asarray(normal), depth, np.asarray(w5), self.blending_C)
+        if u <= 0.0:
+            return None
+        return ContactGeometry(u, force_dir, w, w6, point, sin_alpha,
                                self._state(depth, sin_alpha, w5, w6, p5, R5),
-                               dnormal=dnormal, dpoint=dpoint, depth_normal=normal)
+                               dnormal=dnormal, dpoint=dpoint, depth_normal=nu)
 
     def _support(self, R: np.ndarray, centre: np.ndarray, axes: np.ndarray, d: np.ndarray):
         """Support point and support function of a hyperellipsoid (eq. 2.2) in direction d.

@@ -132,17 +132,24 @@ def blend_offset(m, radius, C):
 # ----------------------------------------------------------------- cylinder facets
 
 @njit(cache=True)
-def cylinder_contact(R, t, geo, normal, C, tangent=True):
-    """Force direction, blended point and their derivatives of one cylinder pair (2.3.2).
+def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
+    """Force direction, depth, blended point and derivatives of one cylinder pair (2.3.2).
 
     R, t: world pose of the disc joint frame J; geo: the pair's geometry row;
-    normal: coal's contact normal (direction of the force on C5); C: eq. 2.6.
-    The force acts along the normal of the penetrated face (the face whose
-    normal is closer to coal's); its point moves along the radius of the
-    penetrating cylinder from the mid face centre (DECISION: the midpoint of
-    the two face centres, so nothing jumps when the penetrated face changes
-    near parallel) to the rim by beta = 1 - exp(-C sin alpha) (eq. 2.6).
-    Returns (force_dir, point, dpoint (3, 6), dnormal (3, 6), sin_alpha).
+    normal, depth, witness: coal's contact normal (direction of the force on
+    C5), penetration and witness point on C5; C: eq. 2.6.
+
+    The penetrated face is the one whose normal coal's normal is closer to, and
+    the force acts along that face's normal. Where the deepest rim point of the
+    penetrating cylinder lies over the penetrated face, the depth is eq. 2.4,
+    u = c^T n2 + r1 sin(alpha) (smooth, where coal's EPA on the curved rim jumps
+    by ~1e-9 m between polytope facets); elsewhere (edge-edge) coal's depth
+    stands. The point moves along the penetrating cylinder's radius from the mid
+    face centre (DECISION: the midpoint of the two face centres, so nothing
+    jumps when the penetrated face changes near parallel) to its rim by
+    beta = 1 - exp(-C sin alpha) (eq. 2.6).
+    Returns (force_dir, point, dpoint (3, 6), dnormal (3, 6), sin_alpha,
+    depth, depth normal, depth witness): d(depth) = -depth_normal . dx(witness).
     """
     R5 = R @ geo[G_RJ5:G_RJ5 + 9].copy().reshape(3, 3)
     p5 = R @ geo[G_PJ5:G_PJ5 + 3] + t
@@ -159,16 +166,29 @@ def cylinder_contact(R, t, geo, normal, C, tangent=True):
     if edge5:                                           # C5's edge on C6's face
         m = -a6 + (a6 @ a5) * a5                        # towards C6 in C5's face plane
         own, radius = face5, geo[G_R5]
+        other, other_axis, other_radius = face6, a6, geo[G_RR6]
         force_dir = a6.copy()                           # C6's face normal is fixed
     else:                                               # C6's edge on C5's face
         m = -a5 + (a5 @ a6) * a6                        # towards C5 in C6's face plane
         own, radius = face6, geo[G_RR6]
+        other, other_axis, other_radius = face5, a5, geo[G_R5]
         force_dir = -a5
+    # eq. 2.4 at the deepest rim point e, if it lies over the other face
+    sm = math.sqrt(m @ m)
+    e = own + radius * m / sm if sm > 1e-12 else own.copy()
+    lateral = (e - other) - ((e - other) @ other_axis) * other_axis
+    if lateral @ lateral <= other_radius * other_radius:
+        depth = (other - e) @ other_axis            # below the penetrated face
+        witness = e
+        depth_normal = force_dir
+    else:
+        witness = witness.copy()
+        depth_normal = normal.copy()
     off, doff, beta, dbeta = blend_offset(m, radius, C)
     point = fc + beta * (own - fc) + off
     dnormal = np.zeros((3, 6))
     if not tangent:
-        return force_dir, point, dnormal, dnormal, sin_alpha
+        return force_dir, point, dnormal, dnormal, sin_alpha, depth, depth_normal, witness
     w_rot = -skew(a5)                                   # d(a5) = w_rot d(omega)
     dfc = 0.5 * point_map(face5)                        # C6 is fixed
     if edge5:
@@ -181,7 +201,7 @@ def cylinder_contact(R, t, geo, normal, C, tangent=True):
     dm6 = np.zeros((3, 6))
     dm6[:, 3:] = dm
     dpoint = dfc + beta * (down - dfc) + np.outer(own - fc, dbeta @ dm6) + doff @ dm6
-    return force_dir, point, dpoint, dnormal, sin_alpha
+    return force_dir, point, dpoint, dnormal, sin_alpha, depth, depth_normal, witness
 
 
 # ----------------------------------------------------------------- assembly
@@ -310,7 +330,8 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
             nu = contacts[k, C_N:C_N + 3]
             w5 = contacts[k, C_W5:C_W5 + 3]
             if mode == MODE_CYLINDER:
-                n, point, dpoint, dnormal, sin_alpha = cylinder_contact(R, t, geo[k], nu, law[4], tangent)
+                n, point, dpoint, dnormal, sin_alpha, depth, nu, w5 = cylinder_contact(
+                    R, t, geo[k], nu, depth, w5, law[4], tangent)
             else:
                 n = given[k, 0:3].copy()
                 point = given[k, 3:6].copy()
