@@ -387,25 +387,6 @@ def joint_from_pose(R_K6_K5, p_K6_K5, R0, p_J_K5, p_D0):
 
 
 @njit(cache=True)
-def wrench_at_point(J, tau, p):
-    """Wrench [F; M about p] in world axes equivalent to generalized forces tau: J^T w0 = tau."""
-    w0 = np.linalg.solve(J.T, tau)
-    out = np.empty(6)
-    out[:3] = w0[:3]
-    out[3:] = w0[3:] - cross(p, w0[:3])
-    return out
-
-
-@njit(cache=True)
-def joint_rates(J, twist, p):
-    """Joint rates from a twist [v of the point p, omega] (world axes): J qdot = [v + p x w; w]."""
-    V0 = np.empty(6)
-    V0[:3] = twist[:3] + cross(p, twist[3:])
-    V0[3:] = twist[3:]
-    return np.linalg.solve(J, V0)
-
-
-@njit(cache=True)
 def facet_poses(R, t, geo):
     """World poses of the C5 facet frames for the joint frame pose (R, t), and a gap.
 
@@ -438,10 +419,15 @@ def pose_and_facets(R_K6_K5, p_K6_K5, R0, p_J_K5, p_D0, geo):
 
 
 @njit(cache=True)
-def hil_wrench(twist, has_twist, p_K5, q, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F,
+def hil_wrench(twist, has_twist, J_K5, q, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F,
                lig_par, law, contacts, geo, given, load, lig_out, fac_out):
-    """Joint rates from the twist, :func:`tissue_forces`, and the wrench about K5, in one call."""
-    v = joint_rates(J, twist, p_K5) if has_twist else np.zeros(6)
+    """The HIL wrench in one call: joint rates from the twist at K5 (J_K5 qdot = twist),
+    :func:`tissue_forces`, and the wrench about K5 in K6 axes (J_K5^T w = tau).
+
+    J_K5: pinocchio's LOCAL_WORLD_ALIGNED frame Jacobian of K5; J: the WORLD
+    joint Jacobian the assembly works with.
+    """
+    v = np.linalg.solve(J_K5, twist) if has_twist else np.zeros(6)
     tau = tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, lig_par,
                         law, contacts, geo, given, load, False, lig_out, fac_out)[0]
-    return wrench_at_point(J, tau, p_K5)
+    return np.linalg.solve(J_K5.T, tau)

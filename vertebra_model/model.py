@@ -184,6 +184,7 @@ class Segment:
         self._fac_out = np.zeros((n_f, kernels.FACET_OUT_WIDTH))
         self._no_load = np.zeros(10)
         self._zero6 = np.zeros(6)
+        self._fid_K5 = self.model.getFrameId("K5")
 
     # ------------------------------------------------------------ kinematics
     def load_point_J(self, name: str = "K5") -> np.ndarray:
@@ -329,11 +330,15 @@ class Segment:
             raise InputError(f"wrench: non-finite pose or twist (p = {p_K6_K5}, twist = {twist})")
         R, t, q, R5s, p5s, gaps = kernels.pose_and_facets(R_K6_K5, p_K6_K5, self.R0, self.p_J_K5,
                                                           self.p_D0, self._geo)
-        pin.computeJointJacobians(self.model, self.data, q)
-        J = pin.getJointJacobian(self.model, self.data, self.jid, pin.ReferenceFrame.WORLD)
+        model, data = self.model, self.data
+        pin.computeJointJacobians(model, data, q)
+        J = pin.getJointJacobian(model, data, self.jid, pin.ReferenceFrame.WORLD)
+        # K5's frame Jacobian, LOCAL_WORLD_ALIGNED: twist = J_K5 qdot, tau = J_K5^T w_K5
+        pin.updateFramePlacement(model, data, self._fid_K5)
+        J_K5 = pin.getFrameJacobian(model, data, self._fid_K5, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         self._coal_contacts(R, t, R5s, p5s, gaps, precise)
         return kernels.hil_wrench(
-            self._zero6 if twist is None else twist, twist is not None, p_K6_K5, q, J, R, t,
+            self._zero6 if twist is None else twist, twist is not None, J_K5, q, J, R, t,
             self._use_arr, self._disc_k, self.lig_P_J, self.lig_P_K6, self.lig_l0,
             self.lig_curves.eps, self.lig_curves.F, self._lig_par, self._law, self._contacts,
             self._geo, self._given, self._no_load, self._lig_out, self._fac_out)
