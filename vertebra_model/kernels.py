@@ -404,7 +404,7 @@ def facet_poses(R, t, geo):
         ps[k] = R @ geo[k, G_PJ5:G_PJ5 + 3] + t
         R6 = geo[k, G_R6:G_R6 + 9].copy().reshape(3, 3)
         a6 = geo[k, G_S6] * R6[:, 2]
-        cz = abs(a6 @ Rs[k][:, 2])
+        cz = abs(a6[0] * Rs[k, 0, 2] + a6[1] * Rs[k, 1, 2] + a6[2] * Rs[k, 2, 2])
         low5 = ps[k] @ a6 - (cz * geo[k, G_H5] + geo[k, G_R5] * math.sqrt(max(0.0, 1.0 - cz * cz)))
         gaps[k] = low5 - (geo[k, G_P6:G_P6 + 3] @ a6 + geo[k, G_H6])
     return Rs, ps, gaps
