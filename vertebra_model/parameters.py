@@ -8,10 +8,7 @@ misspelled key, a missing or wrong unit, a non-finite number raise
 
 from __future__ import annotations
 
-import copy
-import difflib
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -19,15 +16,16 @@ from typing import Any, Mapping
 import numpy as np
 
 from spinehil.errors import ParameterError
-from spinehil.units import split_key, to_si
+from spinehil.paramfile import read_tables
 
 PARAMS_DIR = Path(__file__).parent / "params"
 DEFAULT_SET = "de_jager_1996"
 LIGAMENT_NAMES = ("ALL", "PLL", "FL", "ISL", "CL_left", "CL_right")
 SIDES = ("left", "right")
 
-# Schema: section -> key -> dimension. None: dimensionless number (no unit
-# allowed); ("vec", dim): 3-vector; tuple of str: one of these strings; str type.
+# Schema (spinehil.paramfile): section -> key -> dimension. None: dimensionless
+# number (no unit allowed); ("vec", dim): 3-vector; tuple of str: one of these
+# strings; str: any string.
 _LIGAMENT = {
     "eps_A_rel": None, "F_A_rel": None, "eps_B_rel": None, "F_B_rel": None,
     "eps_max": None, "F_max": "force", "p_K5": ("vec", "length"),
@@ -182,74 +180,6 @@ def bryant_angles(R: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- loading
 
-def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, dict[str, Any]]:
-    """TOML tree -> {section path: {key: value}} for the leaf tables."""
-    out: dict[str, dict[str, Any]] = {}
-    leaves = {k: v for k, v in tree.items() if not isinstance(v, dict)}
-    if leaves:
-        out[prefix] = leaves
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}.{k}" if prefix else k))
-    return out
-
-
-def _suggest(name: str, options) -> str:
-    close = difflib.get_close_matches(name, list(options), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
-def _convert(section: str, key: str, value: Any, spec: Any, where: str) -> Any:
-    name, unit = split_key(key)
-    label = f"{where}: [{section}] {key!r}"
-    if spec is str:
-        if not isinstance(value, str):
-            raise ParameterError(f"{label} must be a string, got {value!r}")
-        return value
-    if isinstance(spec, tuple) and all(isinstance(s, str) for s in spec) and spec[0] != "vec":
-        if value not in spec:
-            raise ParameterError(f"{label} = {value!r}: expected one of {', '.join(spec)}")
-        return value
-    dimension = spec[1] if isinstance(spec, tuple) else spec
-    values = value if isinstance(spec, tuple) else [value]
-    if isinstance(spec, tuple) and (not isinstance(value, list) or len(value) != 3):
-        raise ParameterError(f"{label} must be a list of 3 numbers, got {value!r}")
-    for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ParameterError(f"{label} must be a number, got {v!r}")
-        if not math.isfinite(v):
-            raise ParameterError(f"{label} = {v!r} is not finite")
-    if dimension is None:
-        if unit not in (None, "", "-"):
-            raise ParameterError(f"{label} is dimensionless and takes no unit, got [{unit}]")
-        si = [float(v) for v in values]
-    else:
-        if unit is None:
-            raise ParameterError(f"{label} has no unit; write it as '{name} [unit]' ({dimension})")
-        si = [to_si(float(v), unit, dimension, label) for v in values]
-    return np.array(si) if isinstance(spec, tuple) else si[0]
-
-
-def _apply_overrides(tree: dict, overrides: Mapping[str, Any], where: str) -> None:
-    """Override ``"section.key [unit]" = value`` entries of a raw TOML tree in place."""
-    for path, value in overrides.items():
-        *sections, key = path.split(".")
-        name, _ = split_key(key)
-        table = tree
-        for s in sections:
-            if not isinstance(table.get(s), dict):
-                raise ParameterError(f"override {path!r}: no section {s!r} in {where}")
-            table = table[s]
-        existing = [k for k in table if split_key(k)[0] == name]
-        if not existing:
-            raise ParameterError(
-                f"override {path!r}: no key {name!r} in [{'.'.join(sections)}] of {where}"
-                + _suggest(name, [split_key(k)[0] for k in table])
-            )
-        del table[existing[0]]
-        table[key] = value
-
-
 def load_params(name_or_path: str | Path = DEFAULT_SET,
                 overrides: Mapping[str, Any] | None = None) -> SegmentParams:
     """Load and validate a C5-C6 parameter set; return it in SI units.
@@ -261,37 +191,7 @@ def load_params(name_or_path: str | Path = DEFAULT_SET,
     if not path.suffix:
         path = PARAMS_DIR / f"{name_or_path}.toml"
     where = str(path)
-    try:
-        tree = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"parameter file not found: {where}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
-    if overrides:
-        tree = copy.deepcopy(tree)
-        _apply_overrides(tree, overrides, where)
-
-    raw = _flatten(tree)
-    for section in raw:
-        if section not in _SCHEMA:
-            raise ParameterError(f"{where}: unknown section [{section}]" + _suggest(section, _SCHEMA))
-    vals: dict[str, dict[str, Any]] = {}
-    for section, spec in _SCHEMA.items():
-        table = raw.get(section)
-        if table is None:
-            raise ParameterError(f"{where}: missing section [{section}]")
-        got: dict[str, Any] = {}
-        for key, value in table.items():
-            name, _ = split_key(key)
-            if name not in spec:
-                raise ParameterError(f"{where}: [{section}] unknown key {key!r}" + _suggest(name, spec))
-            if name in got:
-                raise ParameterError(f"{where}: [{section}] key {name!r} given twice")
-            got[name] = _convert(section, key, value, spec[name], where)
-        missing = [k for k in spec if k not in got]
-        if missing:
-            raise ParameterError(f"{where}: [{section}] missing key(s) {', '.join(missing)}")
-        vals[section] = got
+    vals = read_tables(path, _SCHEMA, overrides)
 
     ligaments = []
     for n in LIGAMENT_NAMES:
