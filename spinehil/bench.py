@@ -75,3 +75,41 @@ def bench_model(n_wrench: int = 5000, n_equilibrium: int = 50, n_relax: int = 3)
         "targets": {"wrench_us_median": 25.0, "equilibrium_ms_median": 0.5},
         "machine": machine(),
     }
+
+
+def bench_platform(n: int = 20000) -> dict[str, Any]:
+    """Platform kinetostatics per control cycle (issue: Stewart platform, performance).
+
+    - IK + J_EE + Q = J^T w at a pose inside the target workspace;
+    - forward kinematics from the previous cycle's pose (warm start) after a
+      motion of 0.1 mm and 0.1 deg, as the controller does every cycle.
+    """
+    from platform_ctrl import kinetostatics as ks
+    from platform_ctrl.geometry import load_platform
+
+    g = load_platform()
+    R, p = ks.pose_matrix(np.array([1e-3, -5e-4, 5e-4, 0.1, -0.08, 0.06]))
+    p = p + g.p_EE0
+    w = np.array([20.0, -20.0, -49.0, 1.8, 0.5, -0.3])
+    t_ik = _timeit(lambda: ks.leg_forces(g, R, p, w), n)
+    R2, p2 = ks.pose_matrix(np.array([1.1e-3, -4e-4, 6e-4, 0.1 + 1.7e-3, -0.08 - 1.7e-3, 0.06]))
+    p2 = p2 + g.p_EE0
+    rho2 = ks.inverse_kinematics(g, R2, p2)
+    iters = []
+
+    def fk():
+        iters.append(ks.forward_kinematics(g, rho2, R, p)[2])
+
+    t_fk = _timeit(fk, max(1000, n // 4))
+    Rf, pf, _ = ks.forward_kinematics(g, rho2, R, p)
+    return {
+        "ik_jacobian_us_median": float(np.median(t_ik) * 1e6),
+        "ik_jacobian_us_p99": float(np.percentile(t_ik, 99) * 1e6),
+        "fk_us_median": float(np.median(t_fk) * 1e6),
+        "fk_us_p99": float(np.percentile(t_fk, 99) * 1e6),
+        "fk_iterations": int(np.median(iters)),
+        "fk_error_m": float(np.abs(pf - p2).max()),
+        "targets": {"ik_jacobian_us_median": 20.0, "fk_us_median": 100.0},
+        "layout": g.layout,
+        "machine": machine(),
+    }

@@ -164,6 +164,8 @@ def cmd_solve(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.target == "platform":
+        return _bench_platform(args)
     from spinehil.bench import bench_model
 
     res = bench_model(n_wrench=args.n)
@@ -183,6 +185,50 @@ def cmd_bench(args) -> int:
         write_json(args.json, res)
         print(f"json: {args.json}")
     return 0
+
+
+def _bench_platform(args) -> int:
+    from spinehil.bench import bench_platform
+
+    res = bench_platform()
+    t = res["targets"]
+    print(f"machine: {res['machine']['processor']}, {res['machine']['cpus']} cpus, Python {res['machine']['python']}; "
+          f"layout {res['layout']}")
+    print(f"IK + J_EE + J^T w per cycle: median {res['ik_jacobian_us_median']:.1f} us, "
+          f"p99 {res['ik_jacobian_us_p99']:.1f} us (target <= {t['ik_jacobian_us_median']:.0f} us)")
+    print(f"forward kinematics, warm start: median {res['fk_us_median']:.1f} us, p99 {res['fk_us_p99']:.1f} us, "
+          f"{res['fk_iterations']} iterations, error {res['fk_error_m']:.1e} m (target <= {t['fk_us_median']:.0f} us)")
+    if args.json:
+        write_json(args.json, res)
+        print(f"json: {args.json}")
+    return 0
+
+
+def cmd_platform(args) -> int:
+    from platform_ctrl.check import check, format_report, plots, public
+
+    res = check(args.layout, args.grid)
+    print(format_report(res))
+    if args.plot:
+        for p in plots(res, args.plot):
+            print(f"plot: {p}")
+    if args.json:
+        write_json(args.json, _jsonable(public(res)))
+        print(f"json: {args.json}")
+    return 0
+
+
+def _jsonable(x: Any) -> Any:
+    import numpy as np
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
 
 
 def cmd_calibrate(args) -> int:
@@ -237,10 +283,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_solve)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=["model"])
+    b.add_argument("target", choices=["model", "platform"])
     b.add_argument("--json")
     b.add_argument("-n", type=int, default=5000, help="wrench calls to time")
     b.set_defaults(func=cmd_bench)
+
+    pl = sub.add_parser("platform", help="Stewart platform kinetostatics")
+    pl.add_argument("action", choices=["check"])
+    pl.add_argument("--layout", choices=["text_3_4", "table_3_5"], default=None,
+                    help="offset-angle layout (ARCHITECTURE.md item 4; default: the parameter file's)")
+    pl.add_argument("--grid", type=int, default=7, help="grid points per pose axis (n^6 poses)")
+    pl.add_argument("--json")
+    pl.add_argument("--plot", help="folder for the workspace and manipulability plots")
+    pl.set_defaults(func=cmd_platform)
 
     c = sub.add_parser("calibrate", help="calibrate the open points on the force cases")
     c.add_argument("dataset", choices=["moroney"])
