@@ -64,6 +64,7 @@ class PlatformGeometry:
     a: np.ndarray
     b: np.ndarray
     z_P0: float                 # neutral height of KP above K0: mid-stroke legs [m]
+    u0: np.ndarray              # neutral unit leg vectors A_i -> B_i (6, 3), K0 = KP axes
     actuator: np.ndarray        # spring_slope, spring_offset, pull_a, pull_b, pull_c
     leg_stiffness: float
     load_cell_max: float
@@ -111,8 +112,9 @@ def build(g: "PlatformGeometry", layout: str, alpha_A: float, alpha_B: float) ->
         raise ParameterError(f"layout {layout}: mid-stroke legs ({g.rho_mid * 1e3:.1f} mm) cannot "
                              f"reach the horizontal joint distance {math.sqrt(d2) * 1e3:.1f} mm")
     z_P0 = math.sqrt(g.rho_mid ** 2 - d2)
+    u0 = (b + [0.0, 0.0, z_P0] - a) / g.rho_mid
     return PlatformGeometry(**{**g.__dict__, "layout": layout, "alpha_A": alpha_A,
-                               "alpha_B": alpha_B, "a": a, "b": b, "z_P0": z_P0})
+                               "alpha_B": alpha_B, "a": a, "b": b, "z_P0": z_P0, "u0": u0})
 
 
 def load_platform(name_or_path: str | Path = DEFAULT_SET, layout: str | None = None,
@@ -138,6 +140,7 @@ def load_platform(name_or_path: str | Path = DEFAULT_SET, layout: str | None = N
         name=v["meta"]["name"], layout="", alpha_A=0.0, alpha_B=0.0,
         r_A=g["r_A"], r_B=g["r_B"], h_EE=g["h_EE"], rho_min=g["rho_min"], rho_max=g["rho_max"],
         joint_limit=g["joint_limit"], a=np.zeros((6, 3)), b=np.zeros((6, 3)), z_P0=0.0,
+        u0=np.zeros((6, 3)),
         actuator=np.array([act["spring_slope"], act["spring_offset"], act["pull_a"],
                            act["pull_b"], act["pull_c"]]),
         leg_stiffness=act["leg_stiffness"], load_cell_max=act["load_cell_max"],

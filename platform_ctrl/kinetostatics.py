@@ -20,6 +20,8 @@ from spinehil.errors import InputError, SolverError
 from vertebra_model.kernels import bryant_angles, cross
 
 FK_TOL_M = 1e-12
+# Leg lengths beyond the strokes by more than this are refused (sensor tolerance) [m].
+STROKE_SLACK_M = 1e-3
 FK_MAX_IT = 20
 # Characteristic length [m] that puts the rotational columns of J^-1 on the
 # scale of the translational ones (the platform radius) for the distance to
@@ -81,28 +83,35 @@ def _exp_so3(w):
 
 
 @njit(cache=True)
-def fk_kernel(rho_meas, R0, p0, a, b, h_EE, tol, max_it):
+def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
     """Newton on SE(3): t = J_EE (rho_meas - rho(X)), p += v, R = exp(omega) R.
 
-    Returns (R, p, iterations, residual [m], smallest singular value of the
-    scaled J^-1 at the solution); iterations = -1 if not converged.
+    Returns (R, p, iterations, residual [m], distance to singularity (smallest
+    singular value of J^-1 with rotational columns / L_CHAR), largest
+    spherical-joint angle [rad]); iterations = -1 if not converged.
     """
     R = R0.copy()
     p = p0.copy()
+    res = 0.0
     for it in range(max_it + 1):
         B, rho, u = _legs(R, p, a, b, h_EE)
         r = rho_meas - rho
         res = np.abs(r).max()
+        Jinv = _inverse_jacobian(p, B, u)
         if res < tol:
-            Jinv = _inverse_jacobian(p, B, u)
-            return R, p, it, res, np.linalg.svd(Jinv)[1][-1]
+            Js = Jinv.copy()
+            Js[:, 3:] /= L_CHAR
+            ang = 0.0
+            for i in range(6):
+                c = (R[0, :] * u[i, 0] + R[1, :] * u[i, 1] + R[2, :] * u[i, 2]) @ u0[i]
+                ang = max(ang, math.acos(min(1.0, max(-1.0, c))))
+            return R, p, it, res, np.linalg.svd(Js)[1][-1], ang
         if it == max_it:
             break
-        Jinv = _inverse_jacobian(p, B, u)
         t = np.linalg.solve(Jinv, r)
         p = p + t[:3]
         R = _exp_so3(t[3:]) @ R
-    return R, p, -1, res, 0.0
+    return R, p, -1, res, 0.0, 0.0
 
 
 # ----------------------------------------------------------------- public, documented
@@ -178,28 +187,32 @@ def forward_kinematics(g: PlatformGeometry, rho: np.ndarray, R0: np.ndarray | No
                        ) -> tuple[np.ndarray, np.ndarray, int]:
     """TCP pose (R, p [m]) from six leg lengths [m] by Newton, warm-started at (R0, p0).
 
-    Raises InputError for non-finite lengths or lengths far outside the strokes,
-    SolverError if Newton does not converge (far from the workspace: no pose
-    has these lengths) or the solution is near a singularity (distance below
-    ``min_distance``, see :func:`manipulability`).
+    Raises InputError for non-finite lengths or lengths outside the strokes
+    (+-1 mm), SolverError if Newton does not converge, if the solution is near
+    a singularity (distance below ``min_distance``, see :func:`manipulability`)
+    or needs spherical-joint angles past their limit (no reachable pose has
+    these lengths).
     """
     rho = np.asarray(rho, dtype=float)
     if rho.shape != (6,) or not np.all(np.isfinite(rho)):
         raise InputError(f"leg lengths must be 6 finite numbers [m], got {rho!r}")
-    slack = 0.5 * (g.rho_max - g.rho_min)
-    if np.any(rho < g.rho_min - slack) or np.any(rho > g.rho_max + slack):
-        raise InputError(f"leg lengths {np.round(rho * 1e3, 2).tolist()} mm lie far outside the "
-                         f"strokes {g.rho_min * 1e3:.1f}-{g.rho_max * 1e3:.1f} mm")
+    if np.any(rho < g.rho_min - STROKE_SLACK_M) or np.any(rho > g.rho_max + STROKE_SLACK_M):
+        raise InputError(f"leg lengths {np.round(rho * 1e3, 2).tolist()} mm lie outside the strokes "
+                         f"{g.rho_min * 1e3:.1f}-{g.rho_max * 1e3:.1f} mm (+-{STROKE_SLACK_M * 1e3:.0f} mm): "
+                         f"no pose of the platform has them")
     R0 = np.eye(3) if R0 is None else np.ascontiguousarray(R0, dtype=float)
     p0 = g.p_EE0 if p0 is None else np.asarray(p0, dtype=float)
-    R, p, it, res, smin = fk_kernel(rho, R0, p0, g.a, g.b, g.h_EE, FK_TOL_M, FK_MAX_IT)
+    R, p, it, res, dist, sph = fk_kernel(rho, R0, p0, g.a, g.b, g.h_EE, g.u0, FK_TOL_M, FK_MAX_IT)
     if it < 0:
         raise SolverError(f"forward kinematics did not converge for leg lengths "
                           f"{np.round(rho * 1e3, 3).tolist()} mm (residual {res:.2e} m): "
                           f"no pose near the start has these lengths")
-    _, dist = manipulability(g, R, p)
     if dist < min_distance:
         raise SolverError(f"forward kinematics: pose near a singularity (distance {dist:.2e})")
+    if sph > g.joint_limit + 1e-9:
+        raise SolverError(f"forward kinematics: leg lengths {np.round(rho * 1e3, 3).tolist()} mm "
+                          f"need spherical-joint angles up to {math.degrees(sph):.1f} deg "
+                          f"(limit {math.degrees(g.joint_limit):.0f} deg): no reachable pose has them")
     return R, p, it
 
 
@@ -249,8 +262,7 @@ def joint_angles(g: PlatformGeometry, u: np.ndarray, R: np.ndarray) -> tuple[np.
     (mid-stroke, zero orientation); the 25 deg limit of 3.4 (5) applies to
     the spherical joints.
     """
-    _, _, u0, _, _ = batch_legs(g, np.zeros((1, 6)))
-    u0 = u0[0]
+    u0 = g.u0
     u_P = np.einsum("nji,nkj->nki", R, u)   # R^T u in KP
     sph = np.arccos(np.clip(np.einsum("nki,ki->nk", u_P, u0), -1.0, 1.0))
     uni = np.arccos(np.clip(np.einsum("nki,ki->nk", u, u0), -1.0, 1.0))
