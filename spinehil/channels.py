@@ -1,0 +1,136 @@
+"""Measured-data channels: CSV files whose header names each channel with its unit.
+
+One home for the channel vocabulary of the rig's data files (identification,
+recordings, residual analysis). A header looks like
+
+    t [s],u1 [V],p1 [bar],s1 [mm],Q1 [N]
+
+Known channels (i = 1..6 is the actuator):
+
+| channel | quantity | SI unit | also accepted |
+|---|---|---|---|
+| `t` | time | s | ms |
+| `u{i}` | valve voltage | V | mV |
+| `p{i}` | muscle pressure (relative) | Pa | bar, kPa |
+| `s{i}` | actuator stroke from the operating point | m | mm |
+| `Q{i}` | actuator force, push positive | N | kN |
+| `x`, `y`, `z` | TCP position | m | mm |
+| `phix`, `phiy`, `phiz` | TCP Bryant angles | rad | deg |
+| `Fx`, `Fy`, `Fz` | TCP force | N | kN |
+| `Mx`, `My`, `Mz` | TCP moment | Nm | |
+
+Reading converts every column to SI. An unknown channel or unit, a missing
+unit, a repeated channel, a non-numeric cell or a non-finite sample is an
+error that names the file, the line and the channel.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from spinehil.errors import InputError, ParameterError
+from spinehil.units import UNITS, split_key
+
+# unit conversions beyond spinehil.units for channels
+_EXTRA_UNITS = {"V": ("voltage", 1.0), "mV": ("voltage", 1e-3)}
+_CHANNEL_DIMENSIONS = [
+    (re.compile(r"^t$"), "time"),
+    (re.compile(r"^u[1-6]$"), "voltage"),
+    (re.compile(r"^p[1-6]$"), "pressure"),
+    (re.compile(r"^s[1-6]$"), "length"),
+    (re.compile(r"^Q[1-6]$"), "force"),
+    (re.compile(r"^(x|y|z)$"), "length"),
+    (re.compile(r"^phi(x|y|z)$"), "angle"),
+    (re.compile(r"^F(x|y|z)$"), "force"),
+    (re.compile(r"^M(x|y|z)$"), "moment"),
+]
+
+
+def channel_dimension(name: str) -> str | None:
+    """The physical dimension of a known channel name, else None."""
+    for pattern, dim in _CHANNEL_DIMENSIONS:
+        if pattern.match(name):
+            return dim
+    return None
+
+
+def unit_factor(channel: str, unit: str | None, where: str) -> float:
+    """Factor from the file's unit to SI for a channel; errors name channel and unit."""
+    dim = channel_dimension(channel)
+    if dim is None:
+        raise InputError(f"{where}: unknown channel {channel!r}; known: t, u1..u6, p1..p6, s1..s6, "
+                         f"Q1..Q6, x, y, z, phix, phiy, phiz, Fx, Fy, Fz, Mx, My, Mz")
+    if unit is None or unit == "":
+        raise InputError(f"{where}: channel {channel!r} has no unit; write it as '{channel} [unit]'")
+    table = {**UNITS, **_EXTRA_UNITS}
+    if unit not in table:
+        raise InputError(f"{where}: channel {channel!r}: unknown unit [{unit}]")
+    udim, factor = table[unit]
+    if udim != dim:
+        allowed = sorted(u for u, (d, _) in table.items() if d == dim)
+        raise InputError(f"{where}: channel {channel!r} is a {dim}; [{unit}] is a {udim} "
+                         f"(use one of {', '.join(allowed)})")
+    return factor
+
+
+@dataclass
+class Channels:
+    """Columns of a data file in SI units, by channel name; ``units`` as in the file."""
+
+    data: dict[str, np.ndarray]
+    units: dict[str, str] = field(default_factory=dict)
+    source: str = ""
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self.data:
+            raise InputError(f"{self.source}: channel {name!r} missing (has {', '.join(self.data)})")
+        return self.data[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.data
+
+    def __len__(self) -> int:
+        return len(next(iter(self.data.values()))) if self.data else 0
+
+
+def read_csv(path: str | Path) -> Channels:
+    """Read a channel CSV (header of ``name [unit]``), converting every column to SI."""
+    path = Path(path)
+    where = str(path)
+    try:
+        with open(path, newline="") as f:
+            rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    except OSError as exc:
+        raise InputError(f"{where}: cannot read: {exc}") from None
+    if len(rows) < 2:
+        raise InputError(f"{where}: needs a header line and at least one data line")
+    names, factors = [], []
+    for col, key in enumerate(rows[0]):
+        try:
+            name, unit = split_key(key)
+        except ParameterError as exc:
+            raise InputError(f"{where}: header column {col + 1}: {exc}") from None
+        if name in names:
+            raise InputError(f"{where}: channel {name!r} appears twice in the header")
+        factors.append(unit_factor(name, unit, where))
+        names.append(name)
+    values = np.empty((len(rows) - 1, len(names)))
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != len(names):
+            raise InputError(f"{where}: line {i} has {len(row)} values, the header {len(names)} channels")
+        for j, cell in enumerate(row):
+            try:
+                x = float(cell)
+            except ValueError:
+                raise InputError(f"{where}: line {i}, channel {names[j]!r}: {cell!r} is not a number") from None
+            if not math.isfinite(x):
+                raise InputError(f"{where}: line {i}, channel {names[j]!r}: sample {cell!r} is not finite")
+            values[i - 2, j] = x * factors[j]
+    units = {n: split_key(k)[1] for n, k in zip(names, rows[0])}
+    return Channels({n: values[:, j] for j, n in enumerate(names)}, units, where)
