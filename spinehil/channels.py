@@ -27,7 +27,6 @@ error that names the file, the line and the channel.
 from __future__ import annotations
 
 import csv
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from spinehil.errors import InputError, ParameterError
-from spinehil.units import UNITS, split_key
+from spinehil.units import UNITS, parse_finite, split_key
 
 # unit conversions beyond spinehil.units for channels
 _EXTRA_UNITS = {"V": ("voltage", 1.0), "mV": ("voltage", 1e-3)}
@@ -125,12 +124,6 @@ def read_csv(path: str | Path) -> Channels:
         if len(row) != len(names):
             raise InputError(f"{where}: line {i} has {len(row)} values, the header {len(names)} channels")
         for j, cell in enumerate(row):
-            try:
-                x = float(cell)
-            except ValueError:
-                raise InputError(f"{where}: line {i}, channel {names[j]!r}: {cell!r} is not a number") from None
-            if not math.isfinite(x):
-                raise InputError(f"{where}: line {i}, channel {names[j]!r}: sample {cell!r} is not finite")
-            values[i - 2, j] = x * factors[j]
+            values[i - 2, j] = parse_finite(cell, f"{where}: line {i}, channel {names[j]!r}") * factors[j]
     units = {n: split_key(k)[1] for n, k in zip(names, rows[0])}
     return Channels({n: values[:, j] for j, n in enumerate(names)}, units, where)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import tempfile
@@ -45,6 +44,8 @@ def write_json(path: str | Path, obj: Any) -> None:
 
 def parse_load_arg(text: str) -> tuple[list[float], list[float]]:
     """``"Fx=0,Fy=0,Fz=-49,Mx=0,My=1.8,Mz=0"`` (N, Nm) -> (force, moment); names bad fields."""
+    from spinehil.paramfile import suggest
+    from spinehil.units import parse_finite
     from vertebra_model.validation import LOAD_KEYS
 
     F, M = [0.0] * 3, [0.0] * 3
@@ -54,19 +55,12 @@ def parse_load_arg(text: str) -> tuple[list[float], list[float]]:
             raise InputError(f"--load: {part!r} is not NAME=VALUE (names: {', '.join(LOAD_KEYS)})")
         name, value = (s.strip() for s in part.split("=", 1))
         if name not in LOAD_KEYS:
-            import difflib
-            close = difflib.get_close_matches(name, list(LOAD_KEYS), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise InputError(f"--load: unknown component {name!r}{hint}; expected {', '.join(LOAD_KEYS)} in N and Nm")
+            raise InputError(f"--load: unknown component {name!r}{suggest(name, LOAD_KEYS)}; "
+                             f"expected {', '.join(LOAD_KEYS)} in N and Nm")
         if name in seen:
             raise InputError(f"--load: {name} given twice")
         seen.add(name)
-        try:
-            x = float(value)
-        except ValueError:
-            raise InputError(f"--load: {name}={value!r} is not a number (N or Nm, no unit suffix)") from None
-        if not math.isfinite(x):
-            raise InputError(f"--load: {name}={value} is not finite")
+        x = parse_finite(value, f"--load: {name}", " (N or Nm, no unit suffix)")
         dim, i = LOAD_KEYS[name]
         (F if dim == "force" else M)[i] = x
     if not seen:

@@ -41,7 +41,7 @@ def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, dict[str, A
     return out
 
 
-def _suggest(name: str, options) -> str:
+def suggest(name: str, options) -> str:
     close = difflib.get_close_matches(name, list(options), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
@@ -93,7 +93,7 @@ def _apply_overrides(tree: dict, overrides: Mapping[str, Any], where: str) -> No
         if not existing:
             raise ParameterError(
                 f"override {path!r}: no key {name!r} in [{'.'.join(sections)}] of {where}"
-                + _suggest(name, [split_key(k)[0] for k in table])
+                + suggest(name, [split_key(k)[0] for k in table])
             )
         del table[existing[0]]
         table[key] = value
@@ -132,12 +132,12 @@ def read_tables(path: str | Path, schema: Mapping[str, Mapping[str, Any]],
     for section, table in raw.items():
         spec = _schema_for(section, schema)
         if spec is None:
-            raise ParameterError(f"{where}: unknown section [{section}]" + _suggest(section, schema))
+            raise ParameterError(f"{where}: unknown section [{section}]" + suggest(section, schema))
         got: dict[str, Any] = {}
         for key, value in table.items():
             name, _ = split_key(key)
             if name not in spec:
-                raise ParameterError(f"{where}: [{section}] unknown key {key!r}" + _suggest(name, spec))
+                raise ParameterError(f"{where}: [{section}] unknown key {key!r}" + suggest(name, spec))
             if name in got:
                 raise ParameterError(f"{where}: [{section}] key {name!r} given twice")
             got[name] = _convert(section, key, value, spec[name], where)

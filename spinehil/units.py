@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 
-from spinehil.errors import ParameterError
+from spinehil.errors import InputError, ParameterError
 
 # unit string -> (dimension, factor to SI)
 UNITS: dict[str, tuple[str, float]] = {
@@ -64,3 +64,14 @@ def to_si(value: float, unit: str, dimension: str, where: str) -> float:
             f"{where}: unit [{unit}] is a {dim}, expected a {dimension} ({', '.join(allowed)})"
         )
     return value * factor
+
+
+def parse_finite(text: str, label: str, hint: str = "") -> float:
+    """A finite number from text; InputError naming ``label`` otherwise."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise InputError(f"{label}: {text!r} is not a number{hint}") from None
+    if not math.isfinite(x):
+        raise InputError(f"{label}: {text!r} is not finite")
+    return x

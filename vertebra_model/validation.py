@@ -168,9 +168,9 @@ def run_case(segment: Segment, protocol: Protocol, case: LoadCase, preload: Equi
     d0 = segment.displacement(preload.q)
     k = MOTIONS.index(case.main)
     unit, f = motion_units(case.main)
-    magnitude = float(np.abs(np.concatenate([case.force, case.moment])).max())
-    sign = float(np.sign(np.concatenate([case.force, case.moment])[np.abs(
-        np.concatenate([case.force, case.moment])).argmax()]))
+    loads = np.concatenate([case.force, case.moment])
+    main_load = loads[np.abs(loads).argmax()]
+    magnitude, sign = float(abs(main_load)), float(np.sign(main_load))
     disp = [segment.displacement(e.q) - d0 for e in curve]
     main = [sign * d[k] * f for d in disp]
     final = curve[-1]
