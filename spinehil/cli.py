@@ -282,6 +282,17 @@ def format_control(res: dict) -> str:
     return "\n".join(lines)
 
 
+def cmd_implant_test(args) -> int:
+    from spinehil.implant_test import format_implant_test, implant_test
+    res = implant_test(args.protocol, args.implant, args.effects, progress=False)
+    print(format_implant_test(res))
+    if args.json:
+        from spinehil.files import write_json
+        write_json(args.json, res)
+        print(f"JSON: {args.json}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job: a full HIL run over Zenoh on the simulated rig (docs/hil.md)."""
     args.protocol = "demo_wrench"
@@ -301,7 +312,7 @@ def cmd_run(args) -> int:
     print(f"HIL run over Zenoh: protocol {proto.name} ({proto.duration:.0f} s), mode {mode}, "
           f"rig {'replay ' + args.replay if args.replay else 'simulated'}, output {out}/")
     res = run_hil(args.protocol, out, mode=mode, replay=args.replay, facets=args.facets,
-                  deadline_ms=args.deadline_ms)
+                  deadline_ms=args.deadline_ms, implant=args.implant)
     print(format_run(res))
     return 0 if not res.get("safe_state") else 1
 
@@ -615,6 +626,8 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--replay", help="with --rig replay: the channel CSV to replay")
     rn.add_argument("--model", dest="facets", choices=["cylinder", "hyperellipsoid"], default="cylinder")
     rn.add_argument("--mode", choices=["virtual", "implant", "wrench"])
+    rn.add_argument("--implant", choices=["elastomeric", "ball_socket"],
+                    help="implant mode, simulated rig: the model implant mounted (default: the protocol's specimen)")
     rn.add_argument("--out", help="run folder (default runs/<protocol>)")
     rn.add_argument("--deadline-ms", type=float, default=15.0, help="1 kHz stream deadline [ms] (safe hold within 20 ms)")
     rn.set_defaults(func=cmd_run)
@@ -632,6 +645,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("dataset", choices=["moroney"])
     c.add_argument("--out", help="calibration file to write (default: the shipped one)")
     c.set_defaults(func=cmd_calibrate)
+
+    it = sub.add_parser("implant-test", help="biofidelic implant test in lockstep: the implant's motion and "
+                                             "load sharing against the intact and implanted models")
+    it.add_argument("protocol", nargs="?", default="implant_siskey", help="an implant-mode protocol (name or TOML)")
+    it.add_argument("--implant", choices=["elastomeric", "ball_socket"],
+                    help="the model implant on the simulated rig (default: the protocol's specimen)")
+    it.add_argument("--effects", default="all", help="plant effects (all, none, 'all,-drift', ...)")
+    it.add_argument("--json", help="write the report here")
+    it.set_defaults(func=cmd_implant_test)
 
     se = sub.add_parser("sensitivity", help="how far each open point moves the validation")
     se.add_argument("--facets", choices=["cylinder", "hyperellipsoid"], default="cylinder")

@@ -40,11 +40,17 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen:
 
 def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: str = "sim",
             replay: str | None = None, facets: str = "cylinder", progress: bool = True,
-            effects: str = "all", timeout_s: float = 600.0, deadline_ms: float = 15.0) -> dict:
-    """One run; returns the summary (also written to OUT/summary.json)."""
+            effects: str = "all", timeout_s: float = 600.0, deadline_ms: float = 15.0,
+            implant: str | None = None) -> dict:
+    """One run; returns the summary (also written to OUT/summary.json). ``implant``
+    (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen)."""
+    from spinehil.lockstep import IMPLANTS
     from spinehil.protocol import load_protocol
     proto = load_protocol(protocol_name)
     mode = mode or proto.mode
+    if implant is None:
+        sp = proto.specimen
+        implant = sp.type if sp is not None and sp.type in IMPLANTS else "elastomeric"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     key = os.urandom(16).hex().encode()
@@ -70,15 +76,19 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             args = ["-m", "spinehil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
                     "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001"]
         elif n == "rig":
-            args = ["-m", "spinehil.realtime", "rig", *common, "--mode", mode, "--effects", effects]
+            args = ["-m", "spinehil.realtime", "rig", *common, "--mode", mode, "--effects", effects,
+                    "--implant", implant]
             if replay:
                 args += ["--replay", replay]
         elif n == "model":
-            args = ["-m", "spinehil.realtime", "model", *common, "--mode", mode, "--facets", facets]
+            args = ["-m", "spinehil.realtime", "model", *common, "--mode", mode, "--facets", facets,
+                    "--implant", implant]
         else:
             args = ["-m", "spinehil.realtime", n, *common, "--deadline-ms", str(deadline_ms)]
         procs[n] = _spawn(args, out / f"{n}.log")
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out)}
+    if mode == "implant":
+        summary["implant"] = implant
     try:
         _watch(procs, rig, key, ep, proto, progress, timeout_s, {n: out / f"{n}.log" for n in procs})
     finally:

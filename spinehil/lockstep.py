@@ -108,12 +108,13 @@ def build(protocol, mode: str | None = None, facets: str = "cylinder", controlle
     codec = Codec(key)
     g = load_platform()
     effects = Effects() if effects is None else effects
+    share_axes = "all"
     if mode == "virtual":
         spec = free_slot()
     elif mode == "implant":
-        if implant is None:
-            raise InputError("implant mode needs an implant model between TCP and rack")
+        implant = implant if implant is not None else implant_of(protocol)
         spec = ImplantSpecimen(implant, g)
+        share_axes = share_axes_of(implant)
     else:
         spec = specimen if specimen is not None else specimen_of(protocol)
     rig = PlatformRig(g, spec, effects=effects, seed=seed, carry_weight=mode != "wrench")
@@ -125,7 +126,7 @@ def build(protocol, mode: str | None = None, facets: str = "cylinder", controlle
     if mode in ("virtual", "implant"):
         from vertebra_model.model import Segment
         tissues = Segment(facets=facets) if mode == "virtual" else Segment(facets=facets, disc=False)
-        model = ModelNode(tissues, g, codec, mode, facets)
+        model = ModelNode(tissues, g, codec, mode, facets, share_axes=share_axes)
     return Lockstep(sup, RigNode(rig, codec), ctrl, model)
 
 
@@ -141,6 +142,28 @@ def specimen_of(protocol):
     return rigid_shaft()
 
 
+IMPLANTS = ("elastomeric", "ball_socket")
+
+
+def implant_of(protocol=None, name: str | None = None):
+    """The model implant an implant-mode run mounts on the simulated rig: ``name``, else
+    the protocol's ``[specimen] type`` (elastomeric or ball_socket), else the elastomeric disc."""
+    from vertebra_model.implants import BallSocketImplant, ElastomericDisc
+    if name is None:
+        sp = getattr(protocol, "specimen", None)
+        name = sp.type if sp is not None and sp.type in IMPLANTS else "elastomeric"
+    if name not in IMPLANTS:
+        raise InputError(f"implant {name!r}: expected one of {', '.join(IMPLANTS)}")
+    return ElastomericDisc() if name == "elastomeric" else BallSocketImplant()
+
+
+def share_axes_of(implant) -> str:
+    """The model node's ``share_axes`` for an implant: ``forces`` for an articulating
+    (ball-and-socket) implant, which carries no moment beyond its friction, else ``all``."""
+    name = implant if isinstance(implant, str) else getattr(implant, "name", "")
+    return "forces" if name in ("ball_socket", "ball-socket", "ball and socket") else "all"
+
+
 def free_slot():
     """Nothing between TCP and rack (virtual specimen): a zero specimen."""
     from platform_ctrl.plant import LinearSpecimen
@@ -150,33 +173,57 @@ def free_slot():
 class ImplantSpecimen:
     """A physical implant between TCP (C6 side) and rack (C5 side) for the simulated rig:
     the implant model's wrench on C5 at the measured TCP pose, carried across the
-    substeps by its finite-difference tangent (as :class:`~platform_ctrl.plant.C5C6Specimen`)."""
+    substeps by its finite-difference tangent (as :class:`~platform_ctrl.plant.C5C6Specimen`).
+
+    Damping D [Ns/m, Nms/rad, at the TCP, K0 axes]: the implant's own viscous
+    term (finite differences in the twist at the implanted pose), at least
+    5 % of critical against the platform's mass and inertia on each axis (the
+    jig's structural damping, as C5C6Specimen). DECISION: the first version
+    dropped the implant's damping; the 600 N/mm elastomeric disc then rang at
+    66 Hz in the force loop, even in wrench mode.
+    """
 
     name = "implant"
 
-    def __init__(self, implant, geometry):
+    def __init__(self, implant, geometry, zeta_min: float = 0.05):
         from spinehil.nodes import reference_K5
         self.implant = implant
         self.R_0K5, self.p_0K5 = reference_K5(geometry)
         self.p_ref = geometry.p_EE0.copy()
         self.R_ref = np.eye(3)
         self.K = np.zeros((6, 6))
-        h = 1e-6
+        D = np.zeros((6, 6))
+        state = getattr(implant, "state", None)
+        state = None if state is None else np.copy(state)
+        zero = np.zeros(6)
+        h, hv = 1e-6, 1e-4
         for j in range(6):
             d = np.zeros(6)
             d[j] = h
             self.K[:, j] = -(self._w(d) - self._w(-d)) / (2 * h)
-        self.D = np.diag(np.full(6, 0.0))
+            d[j] = hv
+            D[:, j] = -(self._w(zero, d) - self._w(zero, -d)) / (2 * hv)
+        if state is not None:
+            implant.reset(state)                  # the probes must not move a friction anchor
+        inertia = np.array([geometry.mass] * 3 + [0.03] * 3)
+        floor = 2 * zeta_min * np.sqrt(np.abs(np.diag(self.K)) * inertia)
+        D = 0.5 * (D + D.T)
+        self.D = D + np.diag(np.maximum(floor - np.diag(D), 0.0))
 
-    def _w(self, x: np.ndarray, twist=None) -> np.ndarray:
-        """The implant's wrench on the platform (C6 side) at TCP displacement x, TCP, K0 axes."""
+    def _w(self, x: np.ndarray, tcp_twist: np.ndarray | None = None) -> np.ndarray:
+        """The implant's wrench on the platform (C6 side) at TCP displacement x [m, rad]
+        and TCP twist [m/s, rad/s, K0] (None: static), at the TCP, K0 axes."""
         from platform_ctrl.kinetostatics import _exp_so3
         from spinehil.nodes import transport_K5_to_K6
         R = _exp_so3(np.ascontiguousarray(x[3:]))
         p = self.p_ref + x[:3]
         R65 = R.T @ self.R_0K5
         p65 = R.T @ (self.p_0K5 - p)
-        w5 = self.implant.wrench(np.ascontiguousarray(R65), p65, None)
+        tw = None
+        if tcp_twist is not None:            # K5 is fixed, K6 moves with the TCP (as ModelNode)
+            v, om = tcp_twist[:3], tcp_twist[3:]
+            tw = np.concatenate([-R.T @ (v + np.cross(om, self.p_0K5 - p)), -R.T @ om])
+        w5 = self.implant.wrench(np.ascontiguousarray(R65), p65, tw)
         w6 = -transport_K5_to_K6(w5, p65)            # on C6 = on the platform
         return np.concatenate([R @ w6[:3], R @ w6[3:]])
 

@@ -48,6 +48,8 @@ COUPLING_DAMPING_RATIO = 0.0
 NEWTON_STEPS = 1          # at most, per cycle on the coupled virtual C6 (warm-started)
 VIRTUAL_TAU = 0.005       # [s] time constant of the virtual C6 against the coupling
 TANGENT_EVERY = 4         # cycles between refreshes of one tangent column (a full one in 24 ms)
+SHARE_TAU = 0.1           # [s] implant mode: time constant of the implant-share low-pass
+SHARE_AXES = {"all": np.ones(6), "forces": np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])}
 # Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
 # good sample (15 ms + one cycle), issue 5.
 DEADLINE_S = 0.015
@@ -201,11 +203,15 @@ class ModelNode:
 
     ``tissues``: a :class:`vertebra_model.model.Segment` (the whole segment for the
     virtual mode, one without its disc for the implant mode) or anything with its
-    ``wrench(R_K6_K5, p_K6_K5, twist)``.
+    ``wrench(R_K6_K5, p_K6_K5, twist)``. ``share_axes`` (implant mode): the axes on
+    which the implant's share is taken over (see :meth:`target`): ``all``, or
+    ``forces`` for an articulating implant (ball and socket) that carries no
+    moment beyond its friction.
     """
 
     def __init__(self, tissues, geometry, codec: Codec, mode: str = "virtual", name: str = "cylinder",
-                 T_0K5: tuple[np.ndarray, np.ndarray] | None = None, coupling=None):
+                 T_0K5: tuple[np.ndarray, np.ndarray] | None = None, coupling=None,
+                 share_axes: str = "all"):
         if mode not in ("virtual", "implant"):
             raise InputError(f"model node: mode {mode!r} needs no model (virtual or implant)")
         self.tissues, self.g, self.codec, self.mode, self.name = tissues, geometry, codec, mode, name
@@ -225,6 +231,11 @@ class ModelNode:
         self.k_col = 0
         self.n_cycle = 0
         self.W_v = np.zeros(6)
+        self.share = np.zeros(6)       # implant mode: what the implant carries (N, Nm at the TCP, K0)
+        self.share_tau = SHARE_TAU
+        if share_axes not in SHARE_AXES:
+            raise InputError(f"model node: share_axes {share_axes!r}: expected one of {', '.join(SHARE_AXES)}")
+        self.share_mask = SHARE_AXES[share_axes]
 
     def on_state(self, payload: bytes, now: float) -> list:
         msg = _decode(self.codec, payload, "state", self.counters)
@@ -290,7 +301,7 @@ class ModelNode:
 
         def resid(xv):
             W = self.wrench_on_platform(xv)
-            return W, W + self.K_c * (x - xv) - P * (xv - x_prev)
+            return W, W + self.K_c * (x - xv) + self.share - P * (xv - x_prev)
 
         W, r = resid(self.x_v)
         refreshed = False
@@ -321,6 +332,21 @@ class ModelNode:
                 # creep by the last, smallest step rather than freeze the virtual C6
                 self.x_v, W, r = self.x_v + step, W_n, r_n
                 break
+        if self.mode == "implant" and self.n_cycle % TANGENT_EVERY == TANGENT_EVERY // 2:
+            # The implant, physically in the slot, carries part of the load; at rest the
+            # coupling spring would carry it instead (x_v != x: the tissues evaluated
+            # at the wrong pose, 3.7 deg against 2.3 deg). So the coupling also holds
+            # S, a low-pass (SHARE_TAU) of minus the tissues' wrench at the MEASURED
+            # pose: at rest W(x_v) + K_c (x - x_v) = W(x) has x_v = x, and the legs
+            # exert the tissues' wrench at the measured pose, exactly; above 1/SHARE_TAU
+            # the tissues still act through the soft coupling. Evaluated every
+            # TANGENT_EVERY cycles (one more wrench each time). DECISION: only on the
+            # force axes for an articulating implant: its moment share is its friction
+            # (mu |F| R ~ 0.06 Nm, so <= 0.2 deg through K_c), and taking over the
+            # moments left the rendered facets alone against the platform's rotation
+            # (it diverged in 2.5 s).
+            a = min(1.0, TANGENT_EVERY * self.dt_nominal / self.share_tau)
+            self.share += self.share_mask * a * (-self.wrench_on_platform(x) - self.share)
         self.W_v = W
         return self.W_v - self.D_c * twist
 

@@ -61,7 +61,7 @@ STIFFNESS_KEYS = {"kx": "stiffness", "ky": "stiffness", "kz": "stiffness",
 
 MODES = ("virtual", "implant", "wrench")
 FRAMES = ("segment", "tcp")
-SPECIMEN_TYPES = ("shaft", "spring", "c5c6")
+SPECIMEN_TYPES = ("shaft", "spring", "c5c6", "elastomeric", "ball_socket")
 WAVES = ("sine", "triangle")
 SEGMENT_TYPES = ("ramp", "hold", "step", "ramp_hold", "cycle", "repeat")
 METRICS = {
@@ -124,7 +124,8 @@ class Limits:
 class Specimen:
     """What the simulated rig carries: ``shaft`` (rigid, fixed end effector, thesis 5.3),
     ``spring`` (linear 6x6 ``stiffness`` [N/m, Nm/rad], diagonal), ``c5c6`` (the
-    vertebra model, parameter set ``params``)."""
+    vertebra model, parameter set ``params``), or in implant mode a model implant
+    (``elastomeric``, ``ball_socket``: :mod:`vertebra_model.implants`, defaults)."""
 
     type: str
     description: str = ""
@@ -552,7 +553,9 @@ def _read_specimen(r: _Reader, tbl: Any) -> Specimen:
     typ = r.string(tbl, "type", label, SPECIMEN_TYPES)
     allowed = {"shaft": ("type", "description"),
                "spring": ("type", "description") + tuple(STIFFNESS_KEYS),
-               "c5c6": ("type", "description", "params")}[typ]
+               "c5c6": ("type", "description", "params"),
+               "elastomeric": ("type", "description"),       # implants (vertebra_model.implants,
+               "ball_socket": ("type", "description")}[typ]  # default parameters)
     required = tuple(STIFFNESS_KEYS) if typ == "spring" else ()
     names = r.check_keys(tbl, allowed, f"{label} (type {typ!r})", required=required)
     desc = r.string(tbl, names["description"], label) if "description" in names else ""

@@ -157,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--facets", default="cylinder", choices=["cylinder", "hyperellipsoid"])
     ap.add_argument("--replay", help="rig: replay this channel CSV instead of simulating")
     ap.add_argument("--effects", default="all")
+    ap.add_argument("--implant", choices=["elastomeric", "ball_socket"], default="elastomeric",
+                    help="rig, implant mode: the model implant mounted between TCP and rack; model: "
+                         "the kind of implant in the slot (ball_socket: the implant's share on the force axes only)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
     ap.add_argument("--start-delay", type=float, default=0.5,
@@ -210,9 +213,12 @@ def _run(a, sess, codec: Codec) -> int:
             node = nodes.ReplayRigNode(a.replay, codec)
         else:
             from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
-            from spinehil.lockstep import free_slot
+            from spinehil.lockstep import ImplantSpecimen, free_slot, implant_of
             eff = Effects.parse(a.effects)
-            spec = rigid_shaft() if (a.mode or "wrench") == "wrench" else free_slot()
+            if a.mode == "implant":
+                spec = ImplantSpecimen(implant_of(name=a.implant), g)
+            else:
+                spec = rigid_shaft() if (a.mode or "wrench") == "wrench" else free_slot()
             kw = dict(effects=eff, seed=a.seed, carry_weight=(a.mode or "wrench") != "wrench")
             PlatformRig(g, spec, **kw).step(np.full(6, 5.0))   # compile before declaring liveliness
             node = nodes.RigNode(PlatformRig(g, spec, **kw), codec)
@@ -229,7 +235,8 @@ def _run(a, sess, codec: Codec) -> int:
         from vertebra_model.model import Segment
         mode = a.mode or "virtual"
         tissues = Segment(facets=a.facets) if mode == "virtual" else Segment(facets=a.facets, disc=False)
-        node = nodes.ModelNode(tissues, g, codec, mode, a.facets)
+        from spinehil.lockstep import share_axes_of
+        node = nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=share_axes_of(a.implant))
         node.takeover = a.takeover
         loop = Loop(sess, a.rig, f"model-{a.facets}", {"pose": node.on_pose, "state": node.on_state},
                     ["wrench"])

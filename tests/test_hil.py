@@ -276,6 +276,49 @@ def test_virtual_specimen_reproduces_the_model_equilibrium(tmp_path):
     assert hil_deg == pytest.approx(model_deg + np.degrees(seg.displacement(pre.q)[4]), abs=0.25)
 
 
+def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
+    """An elastomeric disc in the slot, the model renders the tissues without disc: under
+    49 N + 1.8 Nm flexion C5 settles where the implanted segment's statics put it (the
+    coupling must not carry the implant's share: it did, 3.7 deg against 2.3 deg)."""
+    from spinehil import lockstep
+    from vertebra_model.implants import ElastomericDisc, implanted_equilibrium
+    from vertebra_model.model import Segment
+    from vertebra_model.statics import solve_equilibrium
+    f = tmp_path / "flx_implant.toml"
+    f.write_text(FLX.replace('mode = "virtual"', 'mode = "implant"'))
+    ls = lockstep.build(load_protocol(str(f)), implant=ElastomericDisc())
+    assert ls.model.share_mask.tolist() == [1.0] * 6
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(4.4)
+    assert ls.ctrl.guard.reason is None
+    tissues, implant, intact = Segment(disc=False), ElastomericDisc(), Segment()
+    unloaded = implanted_equilibrium(tissues, implant, (np.zeros(3), np.zeros(3)))
+    eq = implanted_equilibrium(tissues, implant, (np.array([0, 0, -49.0]), np.array([0, 1.8, 0])),
+                               unloaded.q, from_load=unloaded.load)
+    ref = solve_equilibrium(intact, intact.load(np.zeros(3), np.zeros(3)))     # the TCP's neutral pose
+    pred_deg = np.degrees(eq.displacement[4] - intact.displacement(ref.q)[4])
+    hil_deg = -np.degrees(ls.ctrl.pose[4] - ls.ctrl.pose0[4])
+    assert pred_deg == pytest.approx(2.31, abs=0.05)
+    assert hil_deg == pytest.approx(pred_deg, abs=0.05)
+
+
+def test_implant_specimen_keeps_the_implant_damping():
+    """The simulated implant brings its own damping into the rig (without it the 600 N/mm
+    disc rang at 66 Hz in the force loop), and at least 5 % of critical on every axis."""
+    from spinehil.lockstep import ImplantSpecimen, share_axes_of
+    from vertebra_model.implants import BallSocketImplant, ElastomericDisc
+    s = ImplantSpecimen(ElastomericDisc(), G)
+    assert np.diag(s.D)[:3] == pytest.approx([1000.0] * 3, rel=0.02)       # Ns/m, the disc's b
+    crit = 2 * np.sqrt(np.abs(np.diag(s.K)) * np.array([G.mass] * 3 + [0.03] * 3))
+    assert np.all(np.diag(s.D) >= 0.05 * crit - 1e-9)
+    bs = BallSocketImplant()
+    anchor = np.copy(bs.state)
+    ImplantSpecimen(bs, G)
+    assert np.allclose(bs.state, anchor)                # the damping probes leave its friction state
+    assert share_axes_of(bs) == "forces" and share_axes_of(ElastomericDisc()) == "all"
+
+
 def test_replay_rig_feeds_recorded_samples(tmp_path):
     """--rig replay: a channel CSV (as the recorder exports) drives the controller."""
     from spinehil.nodes import ReplayRigNode
