@@ -94,6 +94,47 @@ def inverse_f1_k(ug, k, l, pdot, p):
     return ug[n - 1]
 
 
+@njit(cache=True)
+def predict_pressure_k(ug, k, l, dvds_rev, vint_rev, V0, u, s, p0, dt, f1_gain, n_sub):
+    """Eq. 4.21 integrated: p[k+1] = p[k] + dt (f~1(u[k], p) + f2(s, p) ds/dt) [Pa], explicit
+    Euler in ``n_sub`` substeps per sample of dt [s], s [m] linear within a sample;
+    f~1 of eqs. 4.17/4.20 on the step tables (its rising branch scaled by f1_gain[k]),
+    f2 = gamma p / V(s) dV/ds. Returns p at every sample (p[0] = p0)."""
+    n = len(u)
+    out = np.empty(n)
+    p = p0
+    h = dt / n_sub
+    m = len(ug)
+    for i in range(n):
+        out[i] = p
+        if i == n - 1:
+            break
+        ui = min(max(u[i], ug[0]), ug[m - 1])
+        j = 0
+        while j < m - 2 and ug[j + 1] < ui:
+            j += 1
+        w = (ui - ug[j]) / (ug[j + 1] - ug[j])
+        k1 = k[0, j] + w * (k[0, j + 1] - k[0, j])
+        k2 = k[1, j] + w * (k[1, j + 1] - k[1, j])
+        k3 = k[2, j] + w * (k[2, j + 1] - k[2, j])
+        l2 = l[1, j] + w * (l[1, j + 1] - l[1, j])
+        l3 = l[2, j] + w * (l[2, j + 1] - l[2, j])
+        sdot = (s[i + 1] - s[i]) / dt
+        for q in range(n_sub):
+            sq = s[i] + (q + 0.5) / n_sub * (s[i + 1] - s[i])
+            x = sq / S_SCALE_M
+            d = 0.0
+            for c in dvds_rev:
+                d = d * x + c
+            v = 0.0
+            for c in vint_rev:
+                v = v * x + c
+            inc = k2 * (k1 + k3 - p)
+            f1 = inc * f1_gain[i] if inc > 0.0 else l2 * (l3 - p)
+            p = p + h * (f1 + GAMMA * p / (V0 + v) * d * sdot)
+    return out
+
+
 def _design(s, p, exps):
     S, P = np.asarray(s, float) / S_SCALE_M, np.asarray(p, float) / P_SCALE_PA
     return np.stack([S ** i * P ** j for i, j in exps], axis=-1)
@@ -240,6 +281,26 @@ class ActuatorModel:
         for c in self._vcache[1]:
             v = v * x + c
         return self.V0 + v, d
+
+    def predict_pressure(self, u_V, s_m, p0_Pa: float, dt_s: float, f1_gain=None, n_sub: int = 4) -> np.ndarray:
+        """Pressure [Pa] the model predicts from the valve voltage u [V] and the stroke s [m]
+        sampled every dt [s], from p0 [Pa]: eq. 4.21 (f~1 of eqs. 4.17/4.20 + f2 ds/dt)
+        integrated open loop (:func:`predict_pressure_k`). ``f1_gain`` (per sample) scales
+        the filling branch (a supply-pressure change); default 1."""
+        u = np.ascontiguousarray(u_V, dtype=float)
+        s = np.ascontiguousarray(s_m, dtype=float)
+        g = np.ones(len(u)) if f1_gain is None else np.ascontiguousarray(f1_gain, dtype=float)
+        if self._vcache is None:
+            self._volume_slope(0.0)
+        d_rev, v_rev = (np.array(c, dtype=float) for c in self._vcache)
+        return predict_pressure_k(np.asarray(self.u_grid, float), np.asarray(self.k, float),
+                                  np.asarray(self.l, float), d_rev, v_rev, float(self.V0), u, s,
+                                  float(p0_Pa), float(dt_s), g, int(n_sub))
+
+    def force_series(self, s_m, p_Pa) -> np.ndarray:
+        """g(s, p) [N] (eq. 4.28 on the grid, as :meth:`force_at`) for arrays of s [m], p [Pa]."""
+        s, p = np.asarray(s_m, float), np.asarray(p_Pa, float)
+        return np.array([self.force_at(float(a), float(b)) for a, b in zip(s, p)])
 
     def inverse_f1(self, pdot: float, p: float) -> float:
         """Eq. 4.36: the voltage u [V] with f~1(u, p) = pdot, on the identified u range.

@@ -293,6 +293,30 @@ def cmd_implant_test(args) -> int:
     return 0
 
 
+def cmd_residual(args) -> int:
+    from spinehil.residual.augmented import save_augmented
+    from spinehil.residual.report import format_text, plots, run
+
+    def say(msg):
+        print(msg, flush=True)
+    rep, res, base = run(args.data, args.model, args.models, args.key_file, args.facets,
+                         progress=say if not args.quiet else None)
+    if args.report:
+        rep["plots"] = plots(rep, res, base, args.report)
+        if res["found"]:
+            rep["augmented_model"] = save_augmented(Path(args.report) / "augmented", args.model,
+                                                    res["found"], base.model_files)
+    print(format_text(rep))
+    for k in ("plots", "augmented_model"):
+        if rep.get(k):
+            print(f"{k.replace('_', ' ')}: {', '.join(rep[k])}")
+    if args.json:
+        from spinehil.files import write_json
+        write_json(args.json, rep)
+        print(f"JSON: {args.json}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job: a full HIL run over Zenoh on the simulated rig (docs/hil.md)."""
     args.protocol = "demo_wrench"
@@ -654,6 +678,19 @@ def build_parser() -> argparse.ArgumentParser:
     it.add_argument("--effects", default="all", help="plant effects (all, none, 'all,-drift', ...)")
     it.add_argument("--json", help="write the report here")
     it.set_defaults(func=cmd_implant_test)
+
+    rs = sub.add_parser("residual", help="find the residual between model and measured data, trace it to "
+                                         "the effect the model lacks, add it, report before and after")
+    rs.add_argument("data", help="channel CSV, MCAP recording of this project or MATLAB .mat file")
+    rs.add_argument("--model", required=True, choices=["actuator", "platform", "vertebra"])
+    rs.add_argument("--models", help="actuator: folder of actuator_N.toml or one file (default: the "
+                                     "identified models); any model: an augmented model written by --report")
+    rs.add_argument("--facets", default="cylinder", choices=["cylinder", "hyperellipsoid"], help="vertebra model")
+    rs.add_argument("--key-file", help="recording: the run key (default: run.key beside it)")
+    rs.add_argument("--json", help="write the report here")
+    rs.add_argument("--report", help="folder for plots and the augmented model")
+    rs.add_argument("--quiet", action="store_true")
+    rs.set_defaults(func=cmd_residual)
 
     se = sub.add_parser("sensitivity", help="how far each open point moves the validation")
     se.add_argument("--facets", choices=["cylinder", "hyperellipsoid"], default="cylinder")

@@ -1,0 +1,204 @@
+"""The current models run on measured inputs: what each predicts, per output channel.
+
+- ``actuator`` (thesis 4.3, the identified :class:`~platform_ctrl.actuator_model.ActuatorModel`
+  of each actuator present): the pressure p_i from the measured valve voltage
+  u_i and stroke s_i (eq. 4.21 integrated open loop from the first measured
+  pressure), and the force Q_i = g(s_i, p_i) (eq. 4.28) from the measured
+  stroke and pressure. DECISION: the force is predicted from the *measured*
+  pressure so that an effect on the gas side (valve, delay, supply) and one
+  on the force side (sensor, hysteresis, drift) show in different channels.
+- ``vertebra`` (thesis chapter 2, :class:`~vertebra_model.model.Segment`): the
+  load on C5 from the measured pose, statics: W = -wrench of the tissues at
+  the pose (about the K5 origin, K6 axes). Pose channels: displacement of C5
+  from the thesis neutral pose, ``x y z`` [m] of the K5 origin in K6 axes and
+  ``phix phiy phiz`` Bryant angles [rad] (``Segment.displacement``).
+- ``platform`` (thesis 3.3): the TCP wrench from the six leg forces at the pose
+  from forward kinematics of the strokes, Q = J^T w inverted: w = J^-T Q minus
+  the platform's weight (TCP, K0 axes), against the measured TCP wrench.
+
+Each :class:`Baseline` gives, per output channel, the prediction and the
+context an effect needs (its own-axis displacement x and velocity v, the
+prediction, the time), the signals the generic detectors scan, and for the
+actuator's pressure a re-simulation with a transformed valve input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from spinehil.errors import InputError
+from spinehil.residual.data import POSE, WRENCH, Dataset
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_MODELS = ROOT / "platform_ctrl" / "params" / "identified"
+
+
+def smooth_derivative(x: np.ndarray, dt: float) -> np.ndarray:
+    """d/dt of a sampled signal [unit/s]: Savitzky-Golay (quadratic, ~20 ms, at least 7 samples)."""
+    from scipy.signal import savgol_filter
+    w = max(7, int(round(0.02 / dt)) | 1)
+    return savgol_filter(x, w, 2, deriv=1, delta=dt)
+
+
+def smooth(x: np.ndarray, dt: float) -> np.ndarray:
+    """Savitzky-Golay smoothing (quadratic, ~20 ms, at least 7 samples), no lag."""
+    from scipy.signal import savgol_filter
+    return savgol_filter(x, max(7, int(round(0.02 / dt)) | 1), 2)
+
+
+@dataclass
+class Output:
+    """One output channel: measured y, predicted yhat (SI), unit for people, and context."""
+
+    name: str
+    y: np.ndarray
+    yhat: np.ndarray
+    unit: str                       # the report's unit (N, Nm, bar)
+    scale: float                    # SI -> report unit factor
+    x: np.ndarray                   # own-axis displacement from the reference [m or rad]
+    v: np.ndarray                   # its rate [m/s or rad/s]
+    group: str                      # pressure | force | moment
+    resim: Callable | None = None   # transform of the valve input -> new yhat (pressure only)
+    actuator: int | None = None
+
+
+@dataclass
+class Baseline:
+    kind: str
+    t: np.ndarray
+    dt: float
+    outputs: dict[str, Output]
+    signals: dict[str, np.ndarray] = field(default_factory=dict)   # for the generic detectors
+    load: np.ndarray | None = None          # axial compression on the specimen [N] (vertebra)
+    model_files: list[str] = field(default_factory=list)
+
+
+def build(kind: str, data: Dataset, models: str | Path | None = None, facets: str = "cylinder") -> Baseline:
+    """The ``kind`` model on ``data`` (``models``: a folder of actuator_N.toml or one file)."""
+    if kind == "actuator":
+        return _actuator(data, models)
+    if kind == "vertebra":
+        return _vertebra(data, facets)
+    if kind == "platform":
+        return _platform(data)
+    raise InputError(f"--model {kind!r}: expected actuator, platform or vertebra")
+
+
+# ------------------------------------------------------------------ actuator
+
+def actuator_model_file(models: str | Path | None, i: int) -> Path:
+    base = Path(models) if models else DEFAULT_MODELS
+    f = base if base.is_file() else base / f"actuator_{i}.toml"
+    if not f.exists():
+        raise InputError(f"no actuator model for actuator {i}: {f} does not exist "
+                         f"(spinehil identify writes it)")
+    return f
+
+
+def load_actuator_model(models, i: int):
+    """The identified model of actuator i, and the augmentation saved with it (if any)."""
+    from platform_ctrl.actuator_model import ActuatorModel
+    from spinehil.residual.augmented import load_augmentation
+    f = actuator_model_file(models, i)
+    return ActuatorModel.load(f), load_augmentation(f), f
+
+
+def _actuator(data: Dataset, models) -> Baseline:
+    from spinehil.residual.augmented import apply_input, apply_output
+    t, dt = data.t, data.dt
+    outs: dict[str, Output] = {}
+    sig: dict[str, np.ndarray] = {"t": t}
+    files = []
+    for i in data.actuators:
+        m, aug, f = load_actuator_model(models, i)
+        files.append(str(f))
+        u, s, p, Q = data[f"u{i}"], data[f"s{i}"], data[f"p{i}"], data[f"Q{i}"]
+        sdot = smooth_derivative(s, dt)
+        s_smooth = smooth(s, dt)          # the stroke's noise would enter eq. 4.21 through ds/dt
+        base_transforms = aug.get(f"p{i}", {}).get("input", []) if aug else []
+
+        def resim(transforms, m=m, u=u, s=s_smooth, p0=p[0], base=tuple(base_transforms)):
+            uu, gain = apply_input(list(base) + list(transforms), u, dt, data.ch)
+            return m.predict_pressure(uu, s, p0, dt, f1_gain=gain)
+
+        phat = resim([])
+        Qhat = m.force_series(s, p)
+        if aug:
+            phat = apply_output(aug.get(f"p{i}", {}).get("output", []), phat, _ctx(t, s, sdot, phat))
+            Qhat = apply_output(aug.get(f"Q{i}", {}).get("output", []), Qhat, _ctx(t, s, sdot, Qhat))
+        # features see the smoothed stroke: the raw one's noise is also in the residual
+        # (through g(s, p)), and a feature built on it would "explain" that noise
+        outs[f"p{i}"] = Output(f"p{i}", p, phat, "bar", 1e-5, s_smooth, sdot, "pressure", resim, i)
+        outs[f"Q{i}"] = Output(f"Q{i}", Q, Qhat, "N", 1.0, s_smooth, sdot, "force", None, i)
+        sig.update({f"u{i}": u, f"s{i}": s, f"ds{i}/dt": sdot, f"p{i}": p,
+                    f"dp{i}/dt": smooth_derivative(p, dt)})
+    return Baseline("actuator", t, dt, outs, sig, model_files=files)
+
+
+def _ctx(t, x, v, yhat) -> dict:
+    return {"t": t, "x": x, "v": v, "yhat": yhat}
+
+
+# ------------------------------------------------------------------ vertebra
+
+def _vertebra(data: Dataset, facets: str) -> Baseline:
+    from vertebra_model.model import Segment
+    from vertebra_model.parameters import bryant_matrix
+    from vertebra_model.statics import solve_equilibrium
+    seg = Segment(facets=facets)
+    d = np.stack([data[c] for c in POSE], axis=1)
+    r0 = seg.params.r_K6_K5
+    W = np.empty((len(d), 6))
+    for k, dk in enumerate(d):
+        R = bryant_matrix(dk[3:]) @ seg.R0
+        W[k] = -seg.wrench(np.ascontiguousarray(R), dk[:3] + r0)
+    eq = solve_equilibrium(seg, seg.load(np.zeros(3), np.zeros(3)))
+    d0 = seg.displacement(eq.q)                           # the unloaded pose: the reference
+    outs = {}
+    sig = {"t": data.t}
+    for j, (w, pc) in enumerate(zip(WRENCH, POSE)):
+        x = smooth(d[:, j], data.dt) - d0[j]         # smoothed: the pose noise is in the residual too
+        v = smooth_derivative(d[:, j], data.dt)
+        grp = "force" if j < 3 else "moment"
+        outs[w] = Output(w, data[w], W[:, j], "N" if j < 3 else "Nm", 1.0, x, v, grp)
+        sig[pc] = d[:, j]
+        sig[f"d{pc}/dt"] = v
+    sig["Fz"] = data["Fz"]
+    return Baseline("vertebra", data.t, data.dt, outs, sig, load=np.maximum(0.0, -data["Fz"]),
+                    model_files=[f"vertebra_model (facets {facets})"])
+
+
+# ------------------------------------------------------------------ platform
+
+def _platform(data: Dataset) -> Baseline:
+    from platform_ctrl import kinetostatics as ks
+    from platform_ctrl.geometry import load_platform
+    from spinehil.nodes import G
+    g = load_platform()
+    s = np.stack([data[f"s{i}"] for i in range(1, 7)], axis=1)
+    Q = np.stack([data[f"Q{i}"] for i in range(1, 7)], axis=1)
+    W = np.empty((len(s), 6))
+    pose = np.empty((len(s), 6))
+    R, p = np.eye(3), g.p_EE0.copy()
+    for k in range(len(s)):
+        R, p, _ = ks.forward_kinematics(g, g.rho_mid + s[k], R, p)
+        W[k] = ks.wrench_of_leg_forces(g, R, p, Q[k])
+        r = R @ (g.com_P - np.array([0.0, 0.0, g.h_EE]))
+        wt = g.mass * G
+        W[k] -= np.array([0.0, 0.0, wt, r[1] * wt, -r[0] * wt, 0.0])
+        pose[k] = ks.pose_vector(R, p)
+    pose[:, :3] -= g.p_EE0
+    outs, sig = {}, {"t": data.t}
+    for j, (w, pc) in enumerate(zip(WRENCH, POSE)):
+        v = smooth_derivative(pose[:, j], data.dt)
+        outs[w] = Output(w, data[w], W[:, j], "N" if j < 3 else "Nm", 1.0, smooth(pose[:, j], data.dt), v,
+                         "force" if j < 3 else "moment")
+        sig[pc] = pose[:, j]
+        sig[f"d{pc}/dt"] = v
+    for i in range(6):
+        sig[f"Q{i + 1}"] = Q[:, i]
+    return Baseline("platform", data.t, data.dt, outs, sig, model_files=["platform_ctrl geometry (FK, J^T)"])

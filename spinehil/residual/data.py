@@ -1,0 +1,214 @@
+"""Measured data for the residual analysis: read, convert to SI, check it can support an answer.
+
+Formats (``load``):
+
+- a channel CSV (:mod:`spinehil.channels`: a header of ``name [unit]``);
+- a recording of this project (``.mcap``; the run key ``run.key`` beside it,
+  or ``key_file``), exported through :func:`spinehil.recorder.export_csv`;
+- a MATLAB ``.mat`` file (the thesis's rig recorded with dSPACE/Simulink):
+  either one variable per channel plus a string variable ``units`` holding
+  the CSV header (``"t [s],u1 [V],..."``), or a matrix ``data`` (samples x
+  channels) with a string/cell variable ``header`` of ``name [unit]`` entries.
+
+Channels and units are those of :mod:`spinehil.channels` (``[kPa]``, ``[m]``,
+``[rad]`` ... are converted); an unknown channel or unit is an error naming it.
+
+``check`` refuses data that cannot support a confident answer, naming the
+problem: too short, a time column that is not strictly increasing (misaligned
+or merged records), uneven sampling or gaps, NaN or infinite samples, a
+constant input, a channel missing for the chosen model.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from spinehil.channels import Channels, read_csv, unit_factor
+from spinehil.errors import InputError, ParameterError
+from spinehil.units import split_key
+
+MIN_SAMPLES = 1000          # fewer cannot be split into fitting and held-out blocks
+MIN_DURATION_S = 5.0
+GAP_FACTOR = 1.5            # a step > 1.5 x the median sampling period is a gap
+JITTER = 0.1                # sampling periods must agree within 10 % of the median
+
+MODELS = ("actuator", "platform", "vertebra")
+POSE = ("x", "y", "z", "phix", "phiy", "phiz")
+WRENCH = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+
+
+@dataclass
+class Dataset:
+    """Checked data in SI units: ``t`` [s] from 0, ``ch`` channel -> samples, ``dt`` [s]."""
+
+    t: np.ndarray
+    ch: dict[str, np.ndarray]
+    dt: float
+    source: str
+    actuators: tuple[int, ...] = ()
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.ch[name]
+
+
+def load(path: str | Path, key_file: str | Path | None = None) -> Channels:
+    """Read DATA (CSV, MCAP recording or MATLAB .mat) into SI channels."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        return _load_recording(path, key_file)
+    if suffix == ".mat":
+        return _load_mat(path)
+    return read_csv(path)
+
+
+def _load_recording(path: Path, key_file) -> Channels:
+    import tempfile
+
+    from spinehil.recorder import export_csv, read_key_file
+    kf = Path(key_file) if key_file else path.parent / "run.key"
+    key = read_key_file(kf) if kf.exists() else b""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "measured.csv"
+        export_csv(path, out, key)
+        ch = read_csv(out)
+    ch.source = str(path)
+    return ch
+
+
+def _strings(x) -> list[str]:
+    """A MATLAB char array / cell array / numpy string array -> list of str."""
+    a = np.asarray(x, dtype=object).ravel()
+    out = []
+    for v in a:
+        if isinstance(v, np.ndarray):
+            out.extend(_strings(v))
+        else:
+            out.append(str(v).strip())
+    return out
+
+
+def _load_mat(path: Path) -> Channels:
+    from scipy.io import loadmat
+    where = str(path)
+    try:
+        m = loadmat(str(path))
+    except Exception as exc:          # scipy raises several types for a bad file
+        raise InputError(f"{where}: not a readable MATLAB file ({exc})") from None
+    if "data" in m and "header" in m:
+        header = _strings(m["header"])
+        data = np.asarray(m["data"], dtype=float)
+        if data.ndim != 2 or data.shape[1] != len(header):
+            raise InputError(f"{where}: 'data' is {data.shape}, the header names {len(header)} channels")
+        cols = {h: data[:, j] for j, h in enumerate(header)}
+    elif "units" in m:
+        header = [h.strip() for h in ",".join(_strings(m["units"])).split(",") if h.strip()]
+        cols = {}
+        for h in header:
+            name = split_key(h)[0]
+            if name not in m:
+                raise InputError(f"{where}: 'units' names {name!r} but there is no such variable")
+            cols[h] = np.asarray(m[name], dtype=float).ravel()
+    else:
+        raise InputError(f"{where}: expected variables 'data' + 'header', or one variable per "
+                         f"channel + 'units' (the CSV header); found {', '.join(k for k in m if not k.startswith('__'))}")
+    out, units = {}, {}
+    n = None
+    for h, v in cols.items():
+        try:
+            name, unit = split_key(h)
+        except ParameterError as exc:
+            raise InputError(f"{where}: header {h!r}: {exc}") from None
+        if name in out:
+            raise InputError(f"{where}: channel {name!r} appears twice")
+        f = unit_factor(name, unit, where)
+        if n is not None and len(v) != n:
+            raise InputError(f"{where}: channel {name!r} has {len(v)} samples, the others {n} (misaligned)")
+        n = len(v)
+        out[name], units[name] = v * f, unit
+    return Channels(out, units, where)
+
+
+def required_channels(model: str, ch: Channels | dict) -> tuple[list[str], tuple[int, ...]]:
+    """The channels ``model`` needs that ``ch`` lacks, and the actuators present (actuator data:
+    any i with all of u_i, p_i, s_i, Q_i; platform: all six s_i, Q_i and the wrench)."""
+    names = set(ch.data if isinstance(ch, Channels) else ch)
+    if model not in MODELS:
+        raise InputError(f"--model {model!r}: expected one of {', '.join(MODELS)}")
+    if model == "actuator":
+        acts = tuple(i for i in range(1, 7) if {f"u{i}", f"p{i}", f"s{i}", f"Q{i}"} <= names)
+        if acts:
+            return [], acts
+        partial = sorted({int(n[1]) for n in names if re.match(r"^[upsQ][1-6]$", n)})
+        if partial:
+            i = partial[0]
+            return [c for c in (f"u{i}", f"p{i}", f"s{i}", f"Q{i}") if c not in names], ()
+        return ["u1", "p1", "s1", "Q1"], ()
+    need = list(POSE + WRENCH) if model == "vertebra" else \
+        [f"s{i}" for i in range(1, 7)] + [f"Q{i}" for i in range(1, 7)] + list(WRENCH)
+    return [c for c in need if c not in names], tuple(range(1, 7)) if model == "platform" else ()
+
+
+def check(ch: Channels, model: str) -> Dataset:
+    """Refuse data that cannot support an answer (see the module docstring); else a Dataset."""
+    where = ch.source or "data"
+    if "t" not in ch:
+        raise InputError(f"{where}: no time channel 't [s]'")
+    missing, acts = required_channels(model, ch)
+    if missing:
+        raise InputError(f"{where}: the {model} model needs channel(s) {', '.join(missing)}; "
+                         f"the data have {', '.join(ch.data)}")
+    t = np.asarray(ch["t"], dtype=float)
+    n = len(t)
+    for name, v in ch.data.items():
+        v = np.asarray(v)
+        if len(v) != n:
+            raise InputError(f"{where}: channel {name!r} has {len(v)} samples, t has {n} (misaligned)")
+        bad = ~np.isfinite(v)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(f"{where}: channel {name!r} has {int(bad.sum())} NaN/infinite samples "
+                             f"(first at sample {k}{f', t = {t[k]:.4f} s' if np.isfinite(t[k]) else ''}); "
+                             f"fill or cut them first: the analysis will not guess")
+    if n < MIN_SAMPLES:
+        raise InputError(f"{where}: too short: {n} samples; the analysis needs at least {MIN_SAMPLES} "
+                         f"(a fitting and a held-out block)")
+    dts = np.diff(t)
+    if np.any(dts <= 0):
+        k = int(np.argmax(dts <= 0))
+        raise InputError(f"{where}: time is not strictly increasing at sample {k + 1} "
+                         f"(t = {t[k]:.6f} then {t[k + 1]:.6f} s): misaligned or merged records")
+    dt = float(np.median(dts))
+    gaps = np.flatnonzero(dts > GAP_FACTOR * dt)
+    if len(gaps):
+        k = int(gaps[0])
+        raise InputError(f"{where}: {len(gaps)} gap(s) in time, the first {dts[k]:.4f} s long at "
+                         f"t = {t[k]:.4f} s (sampling {dt * 1e3:.3f} ms); analyse the pieces separately")
+    if np.any(np.abs(dts - dt) > JITTER * dt):
+        k = int(np.argmax(np.abs(dts - dt) > JITTER * dt))
+        raise InputError(f"{where}: uneven sampling at t = {t[k]:.4f} s ({dts[k] * 1e3:.3f} ms against "
+                         f"the median {dt * 1e3:.3f} ms); resample to a fixed rate first")
+    if t[-1] - t[0] < MIN_DURATION_S:
+        raise InputError(f"{where}: too short: {t[-1] - t[0]:.2f} s; the analysis needs at least "
+                         f"{MIN_DURATION_S:g} s")
+    for name in _inputs(model, acts):
+        v = ch[name]
+        scale = max(np.max(np.abs(v)), 1e-12)
+        if np.ptp(v) <= 1e-9 * scale + 1e-15:
+            raise InputError(f"{where}: input channel {name!r} is constant ({v[0]:g} SI): "
+                             f"nothing excites the model, so no effect can be traced")
+    return Dataset(t - t[0], {k: np.asarray(v, float) for k, v in ch.data.items()}, dt, where, acts)
+
+
+def _inputs(model: str, acts: tuple[int, ...]) -> list[str]:
+    if model == "actuator":
+        return [c for i in acts for c in (f"u{i}", f"s{i}")]
+    if model == "vertebra":
+        return list(POSE[3:])
+    return [f"s{i}" for i in acts]
