@@ -40,6 +40,7 @@ MAX_EFFECTS = 4
 NOISE_RATIO = 1.3           # residual RMS within 1.3 x the noise level ...
 LJUNG_BOX_P = 0.01          # ... and no autocorrelation at 1 %: noise
 INPUT_EFFECTS = ("transport_delay", "valve_dynamics", "supply_variation")
+EIV_RATIO = 2.0             # prediction noise > 2 x the sensor's own: errors in variables, not searched
 
 
 def noise_sigma(r: np.ndarray) -> float:
@@ -73,14 +74,54 @@ class _Channel:
         self.out = out
         self.yhat = out.yhat.copy()
         self.inputs: list = []            # accepted input effects [(name, h)]
+        self.outputs: list = []           # accepted output effects [(Effect, h, report entry)]
+        self.cols: list = []              # their columns on the base: [(Effect, h, entry, X)]
+        self.base_in = None               # prediction with the accepted input effects
         self.base = base
         self.data_channels = data_channels
+
+    def base_ctx(self) -> dict:
+        """The context on the prediction with the accepted input effects only (the base
+        every output effect's columns are taken on: they are fitted jointly)."""
+        o = self.out
+        base_in = self.base_in if self.base_in is not None else o.yhat
+        return dict(self.ctx(), yhat=base_in,
+                    yfeat=base_in if o.yfeat is None else o.yfeat + (base_in - o.yhat))
+
+    def joint(self, X_new: np.ndarray | None, fixed_new: bool, fit: slice) -> tuple[np.ndarray, np.ndarray]:
+        """The prediction with the accepted output effects and a candidate's columns X_new,
+        every free coefficient fitted jointly on the fitting block; (prediction, all free
+        coefficients, the candidate's last)."""
+        o = self.out
+        base_in = self.base_in if self.base_in is not None else o.yhat
+        pred = base_in.copy()
+        free = []
+        for e, h, c, X in self.cols:
+            if e.coef_names:
+                free.append(X)
+            else:
+                pred = pred + X @ np.ones(X.shape[1])
+        if X_new is not None:
+            if fixed_new:
+                pred = pred + X_new @ np.ones(X_new.shape[1])
+            else:
+                free.append(X_new)
+        coef = np.zeros(0)
+        if free:
+            A = np.hstack(free)
+            coef = np.linalg.lstsq(A[fit], (o.y - pred)[fit], rcond=None)[0]
+            pred = pred + A @ coef
+        return pred, coef
+
+    def has(self, name: str) -> bool:
+        return any(n == name for n, _ in self.inputs) or any(e.name == name for e, _, _ in self.outputs)
 
     def ctx(self) -> dict:
         o = self.out
         def resim(extra, o=o, acc=tuple(self.inputs)):
             return o.resim(list(acc) + list(extra))
-        return {"t": self.base.t, "dt": self.base.dt, "yhat": self.yhat, "x": o.x, "v": o.v,
+        yfeat = self.yhat if o.yfeat is None else o.yfeat + (self.yhat - o.yhat)
+        return {"t": self.base.t, "dt": self.base.dt, "yhat": self.yhat, "yfeat": yfeat, "x": o.x, "v": o.v,
                 "load": self.base.load if self.base.load is not None else np.zeros_like(o.x),
                 "resim": resim if o.resim is not None else None, "channels": self.data_channels}
 
@@ -93,45 +134,60 @@ def _fit_effect(e: Effect, chans: dict[str, _Channel], fit: slice, ho: slice, si
     """Fit ``e`` to every channel it can act on; score it on the held-out block (module doc).
     The hyper-parameter is chosen per channel on the fitting block (a delay of the valve
     input must not be pulled toward zero by a force channel that has none)."""
-    use = {n: c for n, c in chans.items() if applicable(e, c.out.group, kind, c.ctx())}
+    use = {n: c for n, c in chans.items() if applicable(e, c.out.group, kind, c.ctx()) and not c.has(e.name)}
     if not use:
         return None
     n_ho = ho.stop - ho.start
     pen = max(e.n_params, 1) * math.log(n_ho)
     channels, score, drop_sum, before_sum = {}, 0.0, 0.0, 0.0
     for n, c in use.items():
-        ctx = c.ctx()
+        ctx = c.base_ctx()
         grid = [None] if e.hyper is None else list(e.grid(ctx))
-        r = c.r
+        y = c.out.y
+        fixed = not e.coef_names
+
+        def trial(h):
+            X = e.features(ctx, h)
+            pred, coef = c.joint(X, fixed, fit)
+            return float(np.sum((y - pred)[fit] ** 2)) / sigma[n] ** 2, X, pred, coef
+
         trials, best = [], None
         for h in grid:
-            X = e.features(ctx, h)
-            coef = e.fit(X[fit], r[fit])
-            sse_fit = float(np.sum((r[fit] - X[fit] @ coef) ** 2)) / sigma[n] ** 2
+            sse_fit, X, pred, coef = trial(h)
             trials.append(sse_fit)
             if best is None or sse_fit < best[0]:
-                best = (sse_fit, h, X, coef, len(trials) - 1)
-        _, h, X, coef, h_idx = best
-        before = float(np.sum(r[ho] ** 2))
-        after = float(np.sum((r[ho] - X[ho] @ coef) ** 2))
+                best = (sse_fit, h, X, pred, coef, len(trials) - 1)
+        _, h, X, pred, coef, h_idx = best
+        if e.hyper is not None and len(grid) > 2:
+            # refine between the neighbours of the best grid value (log scale, bounded)
+            from scipy.optimize import minimize_scalar
+            lo, hi = grid[max(h_idx - 1, 0)], grid[min(h_idx + 1, len(grid) - 1)]
+            opt = minimize_scalar(lambda lh: trial(math.exp(lh))[0], bounds=(math.log(lo), math.log(hi)),
+                                  method="bounded", options={"xatol": 1e-3})
+            if opt.fun < best[0]:
+                h = math.exp(opt.x)
+                _, X, pred, coef = trial(h)
+        k_new = 0 if fixed else X.shape[1]
+        coef_new = coef[len(coef) - k_new:] if k_new else np.ones(X.shape[1])
+        before = float(np.sum(c.r[ho] ** 2))
+        after = float(np.sum((y - pred)[ho] ** 2))
         d_chi2 = (before - after) / sigma[n] ** 2
         if d_chi2 - pen <= 0:
             continue
         score += d_chi2 - pen
         drop_sum += d_chi2
         before_sum += before / sigma[n] ** 2
-        channels[n] = _describe(e, c, h, X, coef, fit, ho, sigma[n], before, after, grid, trials, h_idx)
+        channels[n] = _describe(e, c, h, X, coef_new, (y - pred)[fit], fit, ho, before, after, grid, trials, h_idx)
     if not channels:
         return {"name": e.name, "score": 0.0, "explained_fraction": 0.0, "channels": {}}
     return {"name": e.name, "score": score, "explained_fraction": drop_sum / before_sum, "channels": channels}
 
 
-def _describe(e, ch: _Channel, h, X, coef, fit, ho, sigma, before, after, grid, trials, h_idx) -> dict:
-    """Parameters with standard errors (least squares, inflated for the fit residual's
-    autocorrelation), the hyper-parameter's grid interval, and the held-out F test."""
+def _describe(e, ch: _Channel, h, X, coef, rf, fit, ho, before, after, grid, trials, h_idx) -> dict:
+    """Parameters with standard errors (least squares on the candidate's own columns, inflated
+    for the fit residual rf's autocorrelation), the hyper-parameter's interval on its grid,
+    and the held-out F test."""
     from scipy.stats import f as fdist
-    r = ch.r
-    rf = r[fit] - X[fit] @ coef
     nf = fit.stop - fit.start
     rho = min(max(_lag1(rf), 0.0), 0.999)
     infl = (1 + rho) / (1 - rho)
@@ -169,15 +225,33 @@ def _report(name: str, value: float, out: Output) -> float:
     return float(value) * (out.scale if name in ("offset", "amplitude") and out.group == "pressure" else 1.0)
 
 
-def _accept(e: Effect, res: dict, chans: dict[str, _Channel]) -> None:
+def _accept(e: Effect, res: dict, chans: dict[str, _Channel], fit: slice) -> None:
+    """Add the effect to its channels, then refit the coefficients of every output effect of
+    each such channel jointly on the fitting block (backfitting: two effects found one after
+    the other would otherwise keep the first one's share of the second)."""
     for n, c in res["channels"].items():
         ch = chans[n]
         h = c.get("hyper")
         if c["role"] == "input":
             ch.inputs.append((e.name, h))
-            ch.yhat = ch.out.resim(list(ch.inputs))
         else:
-            ch.yhat = ch.yhat + e.features(ch.ctx(), h) @ np.asarray(c["coefficients_si"])
+            ch.outputs.append((e, h, c))
+        _rebuild(ch, fit)
+
+
+def _rebuild(ch: _Channel, fit: slice) -> None:
+    o = ch.out
+    ch.base_in = o.resim(list(ch.inputs)) if ch.inputs else o.yhat
+    ctx = ch.base_ctx()
+    ch.cols = [(e, h, c, e.features(ctx, h)) for e, h, c in ch.outputs]
+    ch.yhat, coef = ch.joint(None, False, fit)
+    k = 0
+    for e, h, c, X in ch.cols:
+        if e.coef_names:
+            cc = coef[k:k + X.shape[1]]
+            k += X.shape[1]
+            c["coefficients_si"] = [float(v) for v in cc]
+            c["coefficients"] = {nm: _report(nm, v, o) for nm, v in zip(e.coef_names, cc)}
 
 
 def _noise_test(chans: dict[str, _Channel], ho: slice, sigma: dict) -> dict:
@@ -262,15 +336,31 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
     fit, ho = slice(0, split), slice(split, n)
     chans = {k: _Channel(o, base, data_channels) for k, o in base.outputs.items()}
     sigma = {k: noise_sigma(c.r[fit]) for k, c in chans.items()}
+    # Errors in variables: where the noise the prediction inherits from the measured inputs
+    # (through a stiff model: ~1 N per micrometre of pose on the segment's forces) exceeds
+    # the channel's own sensor noise EIV_RATIO times over, a nonlinear model's bias under
+    # that noise (E W(x + n) != W(x): facets, ligament toe) is structure no effect of
+    # the library has, and it mimics one; such channels are reported, not searched.
+    excluded = {}
+    for k, c in list(chans.items()):
+        s_pred, s_meas = noise_sigma(c.out.yhat[fit]), noise_sigma(c.out.y[fit])
+        if s_pred > EIV_RATIO * s_meas:
+            excluded[k] = {"prediction_noise": s_pred * c.out.scale, "sensor_noise": s_meas * c.out.scale,
+                           "unit": c.out.unit,
+                           "reason": f"the prediction's noise from the measured inputs is {s_pred / s_meas:.1f} x "
+                                     f"the sensor's own (errors in variables): not searched"}
+            del chans[k]
+    if not chans:
+        from spinehil.errors import InputError
+        raise InputError("every output channel's prediction is dominated by the noise of the measured "
+                         "inputs (errors in variables); the data cannot support an answer")
     before = {k: c.r.copy() for k, c in chans.items()}
     initial_noise = _noise_test(chans, ho, sigma)
     found, rounds = [], []
     stop = None
     for it in range(max_effects):
         cands = []
-        for e in EFFECTS.values():
-            if any(f["name"] == e.name for f in found):
-                continue
+        for e in EFFECTS.values():              # (an effect found may still join more channels)
             res = _fit_effect(e, chans, fit, ho, sigma, base.kind)
             if res is not None:
                 cands.append(res)
@@ -287,8 +377,13 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
             stop = (f"the best candidate ({best['name']}) explains only {100 * best['explained_fraction']:.1f} % "
                     f"of its channels' held-out residual (< {100 * MIN_EXPLAINED:.0f} %)")
             break
-        _accept(EFFECTS[best["name"]], best, chans)
-        found.append(best)
+        _accept(EFFECTS[best["name"]], best, chans, fit)
+        same = [f for f in found if f["name"] == best["name"]]
+        if same:                                  # more channels for an effect already found
+            same[0]["channels"].update(best["channels"])
+            same[0]["score"] += best["score"]
+        else:
+            found.append(best)
         if all(v["noise"] for v in _noise_test(chans, ho, sigma).values()):
             stop = ("what remains is noise in every channel: RMS within "
                     f"{NOISE_RATIO} x the noise level and Ljung-Box p > {LJUNG_BOX_P}")
@@ -300,7 +395,7 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
     det = detectors(base, chans, ho, only=structured or None) if structured else {}
     return {"fit": fit, "held_out": ho, "found": found, "rounds": rounds, "stop": stop,
             "initial_noise": initial_noise, "final_noise": final_noise, "structured": structured,
-            "detectors": det, "before": before, "chans": chans, "sigma": sigma}
+            "detectors": det, "before": before, "chans": chans, "sigma": sigma, "excluded": excluded}
 
 
 def rates(base: Baseline, chans: dict) -> dict:

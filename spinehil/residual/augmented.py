@@ -38,11 +38,12 @@ def apply_input(transforms: list, u: np.ndarray, dt: float, channels: dict) -> t
 
 
 def apply_output(corrections: list, yhat: np.ndarray, ctx: dict) -> np.ndarray:
-    """yhat + sum of each output effect's features x coefficients [(name, h, coef), ...]."""
+    """yhat + sum of each output effect's features x coefficients [(name, h, coef), ...], every
+    feature taken on the base prediction (as the analysis fits them jointly)."""
+    base = dict(ctx, yhat=np.asarray(yhat, float), yfeat=np.asarray(ctx.get("yfeat", yhat), float))
     out = np.array(yhat, dtype=float)
     for name, h, coef in corrections:
-        c = dict(ctx, yhat=out)
-        out = out + EFFECTS[name].features(c, h) @ np.asarray(coef, float)
+        out = out + EFFECTS[name].features(base, h) @ np.asarray(coef, float)
     return out
 
 

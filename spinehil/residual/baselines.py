@@ -50,6 +50,27 @@ def smooth(x: np.ndarray, dt: float) -> np.ndarray:
     return savgol_filter(x, max(7, int(round(0.02 / dt)) | 1), 2)
 
 
+def smooth_loo(x: np.ndarray, dt: float) -> np.ndarray:
+    """Leave-one-out smoothing [unit of x]: at each sample the quadratic least-squares fit to its
+    neighbours (~20 ms, at least 7 samples) WITHOUT the sample itself, evaluated there.
+
+    Why: the features of an effect are built from measured inputs whose noise also
+    enters the residual (through the model's stiffness); a feature that shares the
+    current sample's noise "explains" it (errors in variables: a pure-noise prediction
+    regressed on itself looks like a sensor gain of -1). Without the centre sample the
+    feature is uncorrelated with that noise.
+    """
+    w = max(7, int(round(0.02 / dt)) | 1)
+    h = w // 2
+    k = np.array([j for j in range(-h, h + 1) if j != 0], float)
+    A = np.stack([np.ones_like(k), k, k * k], axis=1)
+    c = np.linalg.pinv(A)[0]                       # value of the fit at offset 0
+    coef = np.zeros(w)
+    coef[[j + h for j in range(-h, h + 1) if j != 0]] = c
+    xp = np.pad(np.asarray(x, float), h, mode="reflect", reflect_type="odd")
+    return np.convolve(xp, coef[::-1], mode="valid")
+
+
 @dataclass
 class Output:
     """One output channel: measured y, predicted yhat (SI), unit for people, and context."""
@@ -64,6 +85,7 @@ class Output:
     group: str                      # pressure | force | moment
     resim: Callable | None = None   # transform of the valve input -> new yhat (pressure only)
     actuator: int | None = None
+    yfeat: np.ndarray | None = None # the prediction from leave-one-out smoothed inputs (features)
 
 
 @dataclass
@@ -81,11 +103,23 @@ def build(kind: str, data: Dataset, models: str | Path | None = None, facets: st
     """The ``kind`` model on ``data`` (``models``: a folder of actuator_N.toml or one file)."""
     if kind == "actuator":
         return _actuator(data, models)
-    if kind == "vertebra":
-        return _vertebra(data, facets)
-    if kind == "platform":
-        return _platform(data)
-    raise InputError(f"--model {kind!r}: expected actuator, platform or vertebra")
+    if kind not in ("vertebra", "platform"):
+        raise InputError(f"--model {kind!r}: expected actuator, platform or vertebra")
+    base = _vertebra(data, facets) if kind == "vertebra" else _platform(data)
+    if models:                                  # an augmented model written by spinehil residual
+        from spinehil.residual.augmented import apply_output, check_kind, load_augmentation
+        check_kind(models, kind)
+        aug = load_augmentation(models) or {}
+        for ch, a in aug.items():
+            if ch not in base.outputs:
+                raise InputError(f"{models}: augments channel {ch!r}, which the {kind} model has not")
+            o = base.outputs[ch]
+            new = apply_output(a["output"], o.yhat, {"t": base.t, "dt": base.dt, "x": o.x, "v": o.v,
+                                                     "load": base.load, "resim": None, "yfeat": o.yfeat})
+            o.yfeat = o.yfeat + (new - o.yhat)
+            o.yhat = new
+        base.model_files.append(str(models))
+    return base
 
 
 # ------------------------------------------------------------------ actuator
@@ -117,8 +151,9 @@ def _actuator(data: Dataset, models) -> Baseline:
         m, aug, f = load_actuator_model(models, i)
         files.append(str(f))
         u, s, p, Q = data[f"u{i}"], data[f"s{i}"], data[f"p{i}"], data[f"Q{i}"]
-        sdot = smooth_derivative(s, dt)
+        sdot = smooth_derivative(s, dt)   # (a symmetric derivative: no weight on the sample itself)
         s_smooth = smooth(s, dt)          # the stroke's noise would enter eq. 4.21 through ds/dt
+        s_loo = smooth_loo(s, dt)
         base_transforms = aug.get(f"p{i}", {}).get("input", []) if aug else []
 
         def resim(transforms, m=m, u=u, s=s_smooth, p0=p[0], base=tuple(base_transforms)):
@@ -127,20 +162,21 @@ def _actuator(data: Dataset, models) -> Baseline:
 
         phat = resim([])
         Qhat = m.force_series(s, p)
+        Qfeat = m.force_series(s_loo, smooth_loo(p, dt))
         if aug:
-            phat = apply_output(aug.get(f"p{i}", {}).get("output", []), phat, _ctx(t, s, sdot, phat))
-            Qhat = apply_output(aug.get(f"Q{i}", {}).get("output", []), Qhat, _ctx(t, s, sdot, Qhat))
-        # features see the smoothed stroke: the raw one's noise is also in the residual
-        # (through g(s, p)), and a feature built on it would "explain" that noise
-        outs[f"p{i}"] = Output(f"p{i}", p, phat, "bar", 1e-5, s_smooth, sdot, "pressure", resim, i)
-        outs[f"Q{i}"] = Output(f"Q{i}", Q, Qhat, "N", 1.0, s_smooth, sdot, "force", None, i)
+            phat = apply_output(aug.get(f"p{i}", {}).get("output", []), phat, _ctx(t, s_loo, sdot, phat, phat))
+            Qhat = apply_output(aug.get(f"Q{i}", {}).get("output", []), Qhat, _ctx(t, s_loo, sdot, Qhat, Qfeat))
+            Qfeat = Qfeat + (Qhat - m.force_series(s, p))
+        # features see the leave-one-out smoothed stroke and pressure (smooth_loo)
+        outs[f"p{i}"] = Output(f"p{i}", p, phat, "bar", 1e-5, s_loo, sdot, "pressure", resim, i, phat)
+        outs[f"Q{i}"] = Output(f"Q{i}", Q, Qhat, "N", 1.0, s_loo, sdot, "force", None, i, Qfeat)
         sig.update({f"u{i}": u, f"s{i}": s, f"ds{i}/dt": sdot, f"p{i}": p,
                     f"dp{i}/dt": smooth_derivative(p, dt)})
     return Baseline("actuator", t, dt, outs, sig, model_files=files)
 
 
-def _ctx(t, x, v, yhat) -> dict:
-    return {"t": t, "x": x, "v": v, "yhat": yhat}
+def _ctx(t, x, v, yhat, yfeat) -> dict:
+    return {"t": t, "dt": float(t[1] - t[0]), "x": x, "v": v, "yhat": yhat, "yfeat": yfeat, "resim": None}
 
 
 # ------------------------------------------------------------------ vertebra
@@ -150,21 +186,29 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
     from vertebra_model.parameters import bryant_matrix
     from vertebra_model.statics import solve_equilibrium
     seg = Segment(facets=facets)
-    d = np.stack([data[c] for c in POSE], axis=1)
+    # DECISION: the prediction sees the raw pose, so that its noise stays white in the
+    # residual (the noise level is estimated as if it were; a smoothed pose gives coloured
+    # noise, which the search then "explains"). Through the segment's stiffness (up to
+    # ~1 kN/mm axially) each micrometre of pose noise is ~1 N of predicted-wrench noise.
+    d_raw = np.stack([data[c] for c in POSE], axis=1)
+    d = d_raw
     r0 = seg.params.r_K6_K5
-    W = np.empty((len(d), 6))
-    for k, dk in enumerate(d):
+    def wrench(dk):
         R = bryant_matrix(dk[3:]) @ seg.R0
-        W[k] = -seg.wrench(np.ascontiguousarray(R), dk[:3] + r0)
+        return -seg.wrench(np.ascontiguousarray(R), dk[:3] + r0)
+
+    W = np.array([wrench(dk) for dk in d])
+    d_loo = np.stack([smooth_loo(c, data.dt) for c in d.T], axis=1)
+    W_feat = np.array([wrench(dk) for dk in d_loo])
     eq = solve_equilibrium(seg, seg.load(np.zeros(3), np.zeros(3)))
     d0 = seg.displacement(eq.q)                           # the unloaded pose: the reference
     outs = {}
     sig = {"t": data.t}
     for j, (w, pc) in enumerate(zip(WRENCH, POSE)):
-        x = smooth(d[:, j], data.dt) - d0[j]         # smoothed: the pose noise is in the residual too
+        x = d_loo[:, j] - d0[j]                   # features: leave-one-out smoothed (smooth_loo)
         v = smooth_derivative(d[:, j], data.dt)
         grp = "force" if j < 3 else "moment"
-        outs[w] = Output(w, data[w], W[:, j], "N" if j < 3 else "Nm", 1.0, x, v, grp)
+        outs[w] = Output(w, data[w], W[:, j], "N" if j < 3 else "Nm", 1.0, x, v, grp, yfeat=W_feat[:, j])
         sig[pc] = d[:, j]
         sig[f"d{pc}/dt"] = v
     sig["Fz"] = data["Fz"]
@@ -195,8 +239,8 @@ def _platform(data: Dataset) -> Baseline:
     outs, sig = {}, {"t": data.t}
     for j, (w, pc) in enumerate(zip(WRENCH, POSE)):
         v = smooth_derivative(pose[:, j], data.dt)
-        outs[w] = Output(w, data[w], W[:, j], "N" if j < 3 else "Nm", 1.0, smooth(pose[:, j], data.dt), v,
-                         "force" if j < 3 else "moment")
+        outs[w] = Output(w, data[w], W[:, j], "N" if j < 3 else "Nm", 1.0, smooth_loo(pose[:, j], data.dt), v,
+                         "force" if j < 3 else "moment", yfeat=smooth_loo(W[:, j], data.dt))
         sig[pc] = pose[:, j]
         sig[f"d{pc}/dt"] = v
     for i in range(6):

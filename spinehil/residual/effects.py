@@ -5,7 +5,9 @@ a linear combination of feature columns, X(ctx; h) c, where h are its
 nonlinear ("hyper") parameters, searched on a grid, and c its linear
 coefficients, fitted by least squares. ``ctx``: the channel's context (see
 :class:`spinehil.residual.baselines.Output`): time t [s], the prediction
-yhat, the own-axis displacement x from the reference and its rate v, the
+yhat (and ``yfeat``, the prediction from leave-one-out smoothed inputs, which
+the features use: see :func:`spinehil.residual.baselines.smooth_loo`), the
+own-axis displacement x from the reference and its rate v, the
 axial compression (vertebra) and, for an actuator's pressure, a
 re-simulation of the model with a transformed valve input.
 
@@ -131,7 +133,8 @@ def _span(x: np.ndarray) -> float:
 # ------------------------------------------------------------------ the library
 
 def _f_sensor(ctx, h):
-    return np.column_stack([np.ones_like(ctx["yhat"]), ctx["yhat"]])
+    y = ctx.get("yfeat", ctx["yhat"])
+    return np.column_stack([np.ones_like(y), y])
 
 
 def _f_drift(ctx, h):
@@ -147,7 +150,8 @@ def _g_drift(ctx):
 def _f_delay(ctx, h):
     if ctx.get("resim") is not None:
         return (ctx["resim"]([("transport_delay", h)]) - ctx["yhat"])[:, None]
-    return (delayed(ctx["yhat"], ctx["dt"], h) - ctx["yhat"])[:, None]
+    y = ctx.get("yfeat", ctx["yhat"])
+    return (delayed(y, ctx["dt"], h) - y)[:, None]
 
 
 def _g_delay(ctx):

@@ -89,6 +89,7 @@ def summarise(res: dict, base: baselines.Baseline, model: str, ds) -> dict:
         "verdict": verdict, "stop": res["stop"],
         "noise": res["final_noise"], "noise_before": res["initial_noise"],
         "located": res["detectors"],
+        "excluded_channels": res["excluded"],
         "candidates": res["rounds"],
     }
 
@@ -107,6 +108,9 @@ def format_text(rep: dict) -> str:
                  f"held-out residual (confidence {e['confidence']:.3f}); channels "
                  + ", ".join(f"{cn} {c['rms_before']:.4g} -> {c['rms_after']:.4g} {c['unit']}"
                              for cn, c in e["channels"].items()))
+    for cn, d in rep.get("excluded_channels", {}).items():
+        L.append(f"  channel {cn} not searched: {d['reason']} ({d['prediction_noise']:.3g} against "
+                 f"{d['sensor_noise']:.3g} {d['unit']})")
     L.append(f"verdict: {rep['verdict']}; search stopped: {rep['stop']}")
     for cn, d in rep["located"].items():
         lag = d["lagged"][0] if d["lagged"] else None
