@@ -18,6 +18,7 @@ Known channels (i = 1..6 is the actuator):
 | `phix`, `phiy`, `phiz` | TCP Bryant angles | rad | deg |
 | `Fx`, `Fy`, `Fz` | TCP force | N | kN |
 | `Mx`, `My`, `Mz` | TCP moment | Nm | |
+| `psup` | supply pressure (relative) | Pa | bar, kPa |
 
 Reading converts every column to SI. An unknown channel or unit, a missing
 unit, a repeated channel, a non-numeric cell or a non-finite sample is an
@@ -48,6 +49,7 @@ _CHANNEL_DIMENSIONS = [
     (re.compile(r"^phi(x|y|z)$"), "angle"),
     (re.compile(r"^F(x|y|z)$"), "force"),
     (re.compile(r"^M(x|y|z)$"), "moment"),
+    (re.compile(r"^psup$"), "pressure"),
 ]
 
 
@@ -64,7 +66,7 @@ def unit_factor(channel: str, unit: str | None, where: str) -> float:
     dim = channel_dimension(channel)
     if dim is None:
         raise InputError(f"{where}: unknown channel {channel!r}; known: t, u1..u6, p1..p6, s1..s6, "
-                         f"Q1..Q6, x, y, z, phix, phiy, phiz, Fx, Fy, Fz, Mx, My, Mz")
+                         f"Q1..Q6, x, y, z, phix, phiy, phiz, Fx, Fy, Fz, Mx, My, Mz, psup")
     if unit is None or unit == "":
         raise InputError(f"{where}: channel {channel!r} has no unit; write it as '{channel} [unit]'")
     table = {**UNITS, **_EXTRA_UNITS}

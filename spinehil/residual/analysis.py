@@ -356,6 +356,8 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
                          "inputs (errors in variables); the data cannot support an answer")
     before = {k: c.r.copy() for k, c in chans.items()}
     initial_noise = _noise_test(chans, ho, sigma)
+    structured0 = [k for k, v in initial_noise.items() if not v["noise"]]
+    det_before = detectors(base, chans, ho, only=structured0) if structured0 else {}
     found, rounds = [], []
     stop = None
     for it in range(max_effects):
@@ -395,7 +397,7 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
     det = detectors(base, chans, ho, only=structured or None) if structured else {}
     return {"fit": fit, "held_out": ho, "found": found, "rounds": rounds, "stop": stop,
             "initial_noise": initial_noise, "final_noise": final_noise, "structured": structured,
-            "detectors": det, "before": before, "chans": chans, "sigma": sigma, "excluded": excluded}
+            "detectors": det, "detectors_before": det_before, "before": before, "chans": chans, "sigma": sigma, "excluded": excluded}
 
 
 def rates(base: Baseline, chans: dict) -> dict:

@@ -156,7 +156,11 @@ def _actuator(data: Dataset, models) -> Baseline:
         s_loo = smooth_loo(s, dt)
         base_transforms = aug.get(f"p{i}", {}).get("input", []) if aug else []
 
-        def resim(transforms, m=m, u=u, s=s_smooth, p0=p[0], base=tuple(base_transforms)):
+        # row k of u holds the command applied during the interval ending at t_k (recorder
+        # export, identification records); eq. 4.21 steps from t_k with the next row's
+        u_next = np.r_[u[1:], u[-1]]
+
+        def resim(transforms, m=m, u=u_next, s=s_smooth, p0=p[0], base=tuple(base_transforms)):
             uu, gain = apply_input(list(base) + list(transforms), u, dt, data.ch)
             return m.predict_pressure(uu, s, p0, dt, f1_gain=gain)
 

@@ -12,6 +12,9 @@ Formats (``load``):
 
 Channels and units are those of :mod:`spinehil.channels` (``[kPa]``, ``[m]``,
 ``[rad]`` ... are converted); an unknown channel or unit is an error naming it.
+Row k of a valve voltage ``u{i}`` holds the command applied during the sample
+interval ending at t_k (as the recorder's export and the identification
+records write it).
 
 ``check`` refuses data that cannot support a confident answer, naming the
 problem: too short, a time column that is not strictly increasing (misaligned
@@ -197,13 +200,35 @@ def check(ch: Channels, model: str) -> Dataset:
     if t[-1] - t[0] < MIN_DURATION_S:
         raise InputError(f"{where}: too short: {t[-1] - t[0]:.2f} s; the analysis needs at least "
                          f"{MIN_DURATION_S:g} s")
-    for name in _inputs(model, acts):
-        v = ch[name]
-        scale = max(np.max(np.abs(v)), 1e-12)
-        if np.ptp(v) <= 1e-9 * scale + 1e-15:
-            raise InputError(f"{where}: input channel {name!r} is constant ({v[0]:g} SI): "
+    if model == "actuator":
+        # an actuator whose valve or stroke never moved says nothing: leave it out
+        live = tuple(i for i in acts if not any(_constant(ch[c]) for c in (f"u{i}", f"s{i}")))
+        if not live:
+            i = acts[0]
+            c = next(c for c in (f"u{i}", f"s{i}") if _constant(ch[c]))
+            raise InputError(f"{where}: input channel {c!r} is constant ({ch[c][0]:g} SI) on every actuator: "
                              f"nothing excites the model, so no effect can be traced")
+        acts = live
+    for name in _inputs(model, acts):
+        if _constant(ch[name]):
+            raise InputError(f"{where}: input channel {name!r} is constant ({ch[name][0]:g} SI): "
+                             f"nothing excites the model, so no effect can be traced")
+    for name in _outputs(model, acts):
+        if _constant(ch[name]):
+            raise InputError(f"{where}: measured channel {name!r} is constant ({ch[name][0]:g} SI): "
+                             f"a dead sensor or a filled gap; no residual can be formed")
     return Dataset(t - t[0], {k: np.asarray(v, float) for k, v in ch.data.items()}, dt, where, acts)
+
+
+def _constant(v: np.ndarray) -> bool:
+    scale = max(float(np.max(np.abs(v))), 1e-12)
+    return float(np.ptp(v)) <= 1e-9 * scale + 1e-15
+
+
+def _outputs(model: str, acts: tuple[int, ...]) -> list[str]:
+    if model == "actuator":
+        return [c for i in acts for c in (f"p{i}", f"Q{i}")]
+    return list(WRENCH)
 
 
 def _inputs(model: str, acts: tuple[int, ...]) -> list[str]:

@@ -23,7 +23,8 @@ Effects (name: features; hyper-parameters; channels):
   second-order low-pass (natural frequency f, damping 0.7), re-simulated;
   f [Hz]; actuator pressure.
 - ``supply_variation``: the filling branch (eq. 4.17) scaled by the measured
-  supply pressure over its mean (needs a ``psup`` channel); -; actuator pressure.
+  supply pressure over the one the valve tables were identified at (needs a
+  ``psup`` channel); p_ref [Pa]; actuator pressure.
 - ``hysteresis``: a Dahl (rate-independent) state of x with memory width w:
   dz/dx = (1 - z sign(dx)) / w, z in [-1, 1]; w [m or rad]; force, moment.
 - ``coulomb_friction``: tanh(v / v0); v0 [m/s or rad/s]; force, moment.
@@ -163,7 +164,11 @@ def _f_valve(ctx, h):
 
 
 def _f_supply(ctx, h):
-    return (ctx["resim"]([("supply_variation", None)]) - ctx["yhat"])[:, None]
+    return (ctx["resim"]([("supply_variation", h)]) - ctx["yhat"])[:, None]
+
+
+def _g_supply(ctx):
+    return float(np.mean(ctx["channels"]["psup"])) * np.linspace(0.85, 1.15, 31)
 
 
 def _f_hyst(ctx, h):
@@ -216,7 +221,7 @@ EFFECTS: dict[str, Effect] = {e.name: e for e in [
     Effect("transport_delay", ALL, "delay [s]", _g_delay, _f_delay, (), "model rate"),
     Effect("valve_dynamics", ("pressure",), "f [Hz]", lambda ctx: np.geomspace(1.0, 80.0, 26), _f_valve,
            (), "valve input rate", kind="input"),
-    Effect("supply_variation", ("pressure",), None, None, _f_supply, (), "supply pressure",
+    Effect("supply_variation", ("pressure",), "p_ref [Pa]", _g_supply, _f_supply, (), "supply pressure",
            kind="input", needs="psup"),
     Effect("hysteresis", MECH, "width", _g_hyst, _f_hyst, ("amplitude",), "displacement"),
     Effect("coulomb_friction", MECH, "v0", _g_coulomb, _f_coulomb, ("amplitude",), "velocity"),
@@ -249,7 +254,7 @@ def input_transform(name: str, h, u: np.ndarray, dt: float, channels: dict) -> t
         return lowpass2(np.ascontiguousarray(u, dtype=float), dt, float(h), 0.7), None
     if name == "supply_variation":
         ps = np.asarray(channels["psup"], float)
-        return u, ps / np.mean(ps)
+        return u, ps / float(h)
     raise ValueError(f"not an input effect: {name}")
 
 

@@ -9,7 +9,9 @@ JSON (other checks read it)::
                   "explained_fraction": 0.81, "confidence": 0.99, "channels": {CH: {...}}}],
      "held_out": {"start_s": ..., "end_s": ...}, "fit": {"start_s": ..., "end_s": ...},
      "verdict": "effect found" | "no missing effect" | "unexplained structure",
-     "stop": "why the search stopped (which test)", "noise": {CH: {...}}, "located": {...},
+     "stop": "why the search stopped (which test)", "noise": {CH: {...}},
+     "located": {CH: structure left after the effects found}, "located_before": {the same before},
+     "unexplained_structure_remains": bool,
      "candidates": [[round 1 ranking], ...], "augmented_model": [files]}
 
 ``before``/``after`` are held-out RMS values in the report's units (N, Nm,
@@ -89,6 +91,8 @@ def summarise(res: dict, base: baselines.Baseline, model: str, ds) -> dict:
         "verdict": verdict, "stop": res["stop"],
         "noise": res["final_noise"], "noise_before": res["initial_noise"],
         "located": res["detectors"],
+        "located_before": res["detectors_before"],
+        "unexplained_structure_remains": bool(res["structured"]),
         "excluded_channels": res["excluded"],
         "candidates": res["rounds"],
     }

@@ -225,7 +225,8 @@ def _pressure_targets(n: int, dt: float, rng: np.random.Generator, lo: float, hi
 def actuator_data(effects=(), duration_s: float = 60.0, seed: int = 0, model=None,
                   n_actuators: int = 1, noise: bool = True, *, kp_V_per_bar: float = 2.0,
                   p_target_bar: tuple[float, float] = (1.5, 4.5),
-                  noise_sd: Mapping[str, float] | None = None) -> tuple[dict, dict]:
+                  noise_sd: Mapping[str, float] | None = None,
+                  record_supply: bool = False) -> tuple[dict, dict]:
     """Simulated actuator record at 1 kHz: the identified model plus the injected ``effects``.
 
     Each actuator i (1..n_actuators) is a muscle whose stroke s(t) [m] follows
@@ -348,13 +349,21 @@ def actuator_data(effects=(), duration_s: float = 60.0, seed: int = 0, model=Non
         if "drift" in on:
             Q_read += on["drift"]["offset_N"] * (1.0 - np.exp(-t / on["drift"]["tau_s"]))
         s = s_sub[::ACTUATOR_SUBSTEPS]
-        channels[f"u{i}"] = u_cmd + nz["u"]
+        # the project's convention (recorder export, identification records): row k holds the
+        # command that was applied during the interval ending at t_k, i.e. u_cmd[k - 1]
+        channels[f"u{i}"] = np.r_[u_cmd[0], u_cmd[:-1]] + nz["u"]
         channels[f"p{i}"] = p_meas
         channels[f"s{i}"] = s + nz["s"]
         channels[f"Q{i}"] = Q_read + nz["Q"]
         truth["actuators"][i] = {"p": p_true, "s": s, "Q": Q, "F_h": fh, "p_target": p_target,
                                  "p_range_Pa": (float(p_true.min()), float(p_true.max())),
                                  "model_p_range_Pa": tuple(mdl.p_range)}
+    if record_supply:
+        # the rig's supply gauge (6 bar nominal), noise as the muscle pressures: the filling
+        # rate follows it when supply_variation is on, and nothing in the model uses it
+        sup = truth["effects"].get("supply_variation")
+        wav = (1.0 + sup["amplitude"] * np.sin(2 * math.pi * t / sup["period_s"])) if sup else np.ones(n)
+        channels["psup"] = 6e5 * wav + (rng.normal(0.0, sd_all["p"], n) if noise else 0.0)
     return channels, truth
 
 
