@@ -240,3 +240,23 @@ def test_effect_outside_the_library_is_located(tmp_path):
     assert rep["verdict"] != "no missing effect"
     assert rep["located_before"]["Q1"]["regime"][0]["signal"] == "p1"
     assert rep["unexplained_structure_remains"] and rep["located"]["Q1"]["regime"][0]["signal"] == "p1"
+
+
+@pytest.mark.parametrize("effect, name", [("viscous", "viscous_friction"), ("sensor_gain", "sensor_gain")])
+def test_platform_effect_is_found(tmp_path, effect, name):
+    """Platform data: the TCP load cell against J^-T Q minus the weight; joint friction or a
+    miscalibrated load cell."""
+    ch, _ = synth.platform_data(effects=[effect], seed=4)
+    f = tmp_path / "platform.csv"
+    synth.write_csv(ch, f)
+    rep, _, _ = run(str(f), "platform")
+    assert rep["effects"][0]["name"] == name
+    assert max(_reduction(rep, name).values()) >= TARGET
+
+
+def test_platform_null_case(tmp_path):
+    ch, _ = synth.platform_data(effects=[], seed=4)
+    f = tmp_path / "platform.csv"
+    synth.write_csv(ch, f)
+    rep, _, _ = run(str(f), "platform")
+    assert rep["verdict"] == "no missing effect"

@@ -340,9 +340,12 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
     # (through a stiff model: ~1 N per micrometre of pose on the segment's forces) exceeds
     # the channel's own sensor noise EIV_RATIO times over, a nonlinear model's bias under
     # that noise (E W(x + n) != W(x): facets, ligament toe) is structure no effect of
-    # the library has, and it mimics one; such channels are reported, not searched.
+    # the library has, and it mimics one; such channels are reported, not searched. (Only
+    # for models nonlinear at the noise scale: the segment's contacts; the actuator's force
+    # polynomial and the platform's J^T are smooth there, and the leave-one-out features
+    # already keep linear input noise from looking like an effect.)
     excluded = {}
-    for k, c in list(chans.items()):
+    for k, c in list(chans.items()) if base.eiv_sensitive else []:
         s_pred, s_meas = noise_sigma(c.out.yhat[fit]), noise_sigma(c.out.y[fit])
         if s_pred > EIV_RATIO * s_meas:
             excluded[k] = {"prediction_noise": s_pred * c.out.scale, "sensor_noise": s_meas * c.out.scale,

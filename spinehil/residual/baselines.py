@@ -96,6 +96,9 @@ class Baseline:
     outputs: dict[str, Output]
     signals: dict[str, np.ndarray] = field(default_factory=dict)   # for the generic detectors
     load: np.ndarray | None = None          # axial compression on the specimen [N] (vertebra)
+    # the model is nonlinear at the inputs' noise scale (contacts): input noise biases it,
+    # so channels whose prediction noise dominates are not searched (analysis.EIV_RATIO)
+    eiv_sensitive: bool = False
     model_files: list[str] = field(default_factory=list)
 
 
@@ -217,7 +220,7 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
         sig[f"d{pc}/dt"] = v
     sig["Fz"] = data["Fz"]
     return Baseline("vertebra", data.t, data.dt, outs, sig, load=np.maximum(0.0, -data["Fz"]),
-                    model_files=[f"vertebra_model (facets {facets})"])
+                    model_files=[f"vertebra_model (facets {facets})"], eiv_sensitive=True)
 
 
 # ------------------------------------------------------------------ platform

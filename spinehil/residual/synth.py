@@ -647,6 +647,67 @@ _CSV_UNITS = {
 }
 
 
+PLATFORM_EFFECTS = {
+    "viscous": {"b_N_s_per_m": 400.0, "b_Nm_s_per_rad": 4.0},      # joint friction felt at the TCP
+    "sensor_gain": {"gain": 1.03, "offset_N": 1.5, "offset_Nm": 0.05},
+}
+PLATFORM_NOISE = {"s": 2e-7, "Q": 0.3, "force": 0.2, "moment": 0.01}   # m, N, N, Nm
+
+
+def platform_data(effects=(), duration_s: float = 60.0, seed: int = 0, noise: bool = True) -> tuple[dict, dict]:
+    """The platform with a six-axis load cell at the TCP, 100 Hz: a pose multisine (+-3 mm,
+    +-2 deg, 0.05-0.9 Hz), leg forces a multisine about the weight-holding forces (+-120 N).
+
+    Channels (SI): ``t``, ``s1..s6`` (strokes from IK), ``Q1..Q6`` (load cells), ``Fx..Mz``
+    (the TCP wrench: J^-T Q minus the platform's weight, TCP, K0 axes, thesis 3.3), plus the
+    injected effects of :data:`PLATFORM_EFFECTS` (``viscous``: the joints' friction, -b times
+    the TCP twist; ``sensor_gain``: the load cell's gain and offset) and noise
+    (:data:`PLATFORM_NOISE`). Returns (channels, truth)."""
+    from platform_ctrl import kinetostatics as ks
+    from platform_ctrl.geometry import load_platform
+    from spinehil.nodes import G
+    fx = parse_effects(effects, PLATFORM_EFFECTS)
+    g = load_platform()
+    dt = 0.01
+    n = int(round(duration_s / dt))
+    t = np.arange(n) * dt
+    rng = np.random.default_rng(seed)
+    pose = np.zeros((n, 6))
+    vel = np.zeros((n, 6))
+    for j in range(6):
+        amp = 3e-3 if j < 3 else math.radians(2.0)
+        f = rng.uniform(0.05, 0.9, 3)
+        pose[:, j], vel[:, j] = multisine(t, f, np.full(3, amp / 3), rng.uniform(0, 2 * math.pi, 3))
+    S = np.empty((n, 6))
+    Q = np.empty((n, 6))
+    W = np.empty((n, 6))
+    wt = g.mass * G
+    for k in range(n):
+        R, p = ks.pose_matrix(np.r_[g.p_EE0 + pose[k, :3], pose[k, 3:]])
+        S[k] = ks.inverse_kinematics(g, R, p) - g.rho_mid
+        r = R @ (g.com_P - np.array([0.0, 0.0, g.h_EE]))
+        w_weight = np.array([0.0, 0.0, wt, r[1] * wt, -r[0] * wt, 0.0])
+        Q0 = ks.leg_forces(g, R, p, w_weight)
+        Q[k] = Q0 + 120.0 * np.sin(2 * math.pi * (0.07 + 0.05 * np.arange(6)) * t[k] + np.arange(6))
+        W[k] = ks.wrench_of_leg_forces(g, R, p, Q[k]) - w_weight
+    # the twist in K0: translational rate and (small angles) the Bryant rates
+    W_read = W.copy()
+    if "viscous" in fx:
+        b = fx["viscous"]
+        W_read -= np.r_[[b["b_N_s_per_m"]] * 3, [b["b_Nm_s_per_rad"]] * 3] * vel
+    if "sensor_gain" in fx:
+        c = fx["sensor_gain"]
+        W_read = c["gain"] * W_read + np.r_[[c["offset_N"]] * 3, [c["offset_Nm"]] * 3]
+    nz = (lambda sd, shape: rng.normal(0.0, sd, shape)) if noise else (lambda sd, shape: np.zeros(shape))
+    ch = {"t": t}
+    for i in range(6):
+        ch[f"s{i + 1}"] = S[:, i] + nz(PLATFORM_NOISE["s"], n)
+        ch[f"Q{i + 1}"] = Q[:, i] + nz(PLATFORM_NOISE["Q"], n)
+    for j, name in enumerate(("Fx", "Fy", "Fz", "Mx", "My", "Mz")):
+        ch[name] = W_read[:, j] + nz(PLATFORM_NOISE["force" if j < 3 else "moment"], n)
+    return ch, {"kind": "platform", "effects": fx, "pose": pose, "W_model": W}
+
+
 def write_csv(channels: Mapping[str, Iterable[float]], path: str | Path) -> None:
     """Write SI channels as a channel CSV in human units, atomically.
 
