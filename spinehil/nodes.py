@@ -101,10 +101,15 @@ def _decode(codec: Codec, payload: bytes, kind: str, counters: Counters) -> Mess
     return msg
 
 
+def cross3(a, b) -> np.ndarray:
+    """a x b for 3-vectors (np.cross costs ~10 us per call; the model node calls it per cycle)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def transport_K5_to_K6(w5: np.ndarray, p_65: np.ndarray) -> np.ndarray:
     """A wrench [F; M about the K5 origin] -> the same wrench about the K6 origin (K6 axes)."""
     F, M = w5[:3], w5[3:]
-    return np.concatenate([F, M + np.cross(p_65, F)])
+    return np.concatenate([F, M + cross3(p_65, F)])
 
 
 # ------------------------------------------------------------------ rig
@@ -231,6 +236,7 @@ class ModelNode:
         self.k_col = 0
         self.n_cycle = 0
         self.W_v = np.zeros(6)
+        self._W_at = None              # (x_v, load) at which W_v was evaluated
         self.share = np.zeros(6)       # implant mode: what the implant carries (N, Nm at the TCP, K0)
         self.share_tau = SHARE_TAU
         if share_axes not in SHARE_AXES:
@@ -255,7 +261,7 @@ class ModelNode:
         if twist is not None:
             v, om = twist[:3], twist[3:]
             # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
-            tw = np.concatenate([-R.T @ (v + np.cross(om, self.p_0K5 - p)), -R.T @ om])
+            tw = np.concatenate([-R.T @ (v + cross3(om, self.p_0K5 - p)), -R.T @ om])
         w5 = self.tissues.wrench(np.ascontiguousarray(R65), p65, tw)
         w6 = -transport_K5_to_K6(w5 + self.load, p65)
         return np.concatenate([R @ w6[:3], R @ w6[3:]])
@@ -303,7 +309,13 @@ class ModelNode:
             W = self.wrench_on_platform(xv)
             return W, W + self.K_c * (x - xv) + self.share - P * (xv - x_prev)
 
-        W, r = resid(self.x_v)
+        if self._W_at is not None and self._W_at[0] is self.x_v and np.array_equal(self._W_at[1], self.load):
+            # W(x_v) is known from the last accepted step (same x_v, same load): one
+            # wrench evaluation (~66 us) fewer per cycle
+            W = self.W_v
+            r = W + self.K_c * (x - self.x_v) + self.share - P * (self.x_v - x_prev)
+        else:
+            W, r = resid(self.x_v)
         refreshed = False
         it = 0
         while it < NEWTON_STEPS:
@@ -348,6 +360,7 @@ class ModelNode:
             a = min(1.0, TANGENT_EVERY * self.dt_nominal / self.share_tau)
             self.share += self.share_mask * a * (-self.wrench_on_platform(x) - self.share)
         self.W_v = W
+        self._W_at = (self.x_v, self.load.copy())
         return self.W_v - self.D_c * twist
 
     def on_pose(self, payload: bytes, now: float) -> list:

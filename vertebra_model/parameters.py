@@ -166,8 +166,14 @@ def rot_z(a: float) -> np.ndarray:
 
 
 def bryant_matrix(phi: np.ndarray) -> np.ndarray:
-    """R = Rx(phi_x) Ry(phi_y) Rz(phi_z), Bryant angles x-y-z [rad] (thesis 5.1)."""
-    return rot_x(phi[0]) @ rot_y(phi[1]) @ rot_z(phi[2])
+    """R = Rx(phi_x) Ry(phi_y) Rz(phi_z), Bryant angles x-y-z [rad] (thesis 5.1), in closed
+    form (the HIL loops call it every sample; the product of the three is 4x slower)."""
+    cx, sx = math.cos(phi[0]), math.sin(phi[0])
+    cy, sy = math.cos(phi[1]), math.sin(phi[1])
+    cz, sz = math.cos(phi[2]), math.sin(phi[2])
+    return np.array([[cy * cz, -cy * sz, sy],
+                     [cx * sz + sx * sy * cz, cx * cz - sx * sy * sz, -sx * cy],
+                     [sx * sz - cx * sy * cz, sx * cz + cx * sy * sz, cx * cy]])
 
 
 def bryant_angles(R: np.ndarray) -> np.ndarray:

@@ -68,7 +68,8 @@ def summarise(res: dict, base: baselines.Baseline, model: str, ds) -> dict:
                 key = {"delay_s": "delay_s", "tau_s": "tau_s", "f_Hz": "f_Hz"}.get(key, key)
                 params.setdefault(key, c["hyper"])
         params["coefficients"] = {cn: c["coefficients"] for cn, c in f["channels"].items()}
-        conf = min(c["confidence"] for c in f["channels"].values())
+        main = max(f["channels"].values(), key=lambda c: c["rms_before"] / max(c["rms_after"], 1e-300))
+        conf = main["confidence"]                 # on the channel it explains best (per channel below)
         effects.append({"name": f["name"], "parameters": params, "explained_fraction": f["explained_fraction"],
                         "confidence": conf, "score": f["score"], "explanatory": e.explanatory,
                         "channels": {cn: {k: v for k, v in c.items() if k != "coefficients_si"}
