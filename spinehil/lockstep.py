@@ -108,13 +108,13 @@ def build(protocol, mode: str | None = None, facets: str = "cylinder", controlle
     codec = Codec(key)
     g = load_platform()
     effects = Effects() if effects is None else effects
-    share_axes = "all"
+    share_axes, share_centre = "all", None
     if mode == "virtual":
         spec = free_slot()
     elif mode == "implant":
         implant = implant if implant is not None else implant_of(protocol)
         spec = ImplantSpecimen(implant, g)
-        share_axes = share_axes_of(implant)
+        share_axes, share_centre = share_axes_of(implant)
     else:
         spec = specimen if specimen is not None else specimen_of(protocol)
     rig = PlatformRig(g, spec, effects=effects, seed=seed, carry_weight=mode != "wrench")
@@ -126,7 +126,7 @@ def build(protocol, mode: str | None = None, facets: str = "cylinder", controlle
     if mode in ("virtual", "implant"):
         from vertebra_model.model import Segment
         tissues = Segment(facets=facets) if mode == "virtual" else Segment(facets=facets, disc=False)
-        model = ModelNode(tissues, g, codec, mode, facets, share_axes=share_axes)
+        model = ModelNode(tissues, g, codec, mode, facets, share_axes=share_axes, share_centre=share_centre)
     return Lockstep(sup, RigNode(rig, codec), ctrl, model)
 
 
@@ -157,11 +157,15 @@ def implant_of(protocol=None, name: str | None = None):
     return ElastomericDisc() if name == "elastomeric" else BallSocketImplant()
 
 
-def share_axes_of(implant) -> str:
-    """The model node's ``share_axes`` for an implant: ``forces`` for an articulating
-    (ball-and-socket) implant, which carries no moment beyond its friction, else ``all``."""
-    name = implant if isinstance(implant, str) else getattr(implant, "name", "")
-    return "forces" if name in ("ball_socket", "ball-socket", "ball and socket") else "all"
+def share_axes_of(implant) -> tuple[str, np.ndarray | None]:
+    """The model node's ``share_axes`` and ``share_centre`` for an implant (an object or its
+    name): ``forces`` through the ball's centre [m, K6] for an articulating (ball-and-socket)
+    implant, which transmits no moment beyond its friction; else ``all``."""
+    if isinstance(implant, str):
+        implant = implant_of(name=implant) if implant in IMPLANTS else None
+    if getattr(implant, "name", "") == "ball_socket":
+        return "forces", np.asarray(implant.centre, float).copy()
+    return "all", None
 
 
 def free_slot():

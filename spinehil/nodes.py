@@ -208,15 +208,16 @@ class ModelNode:
 
     ``tissues``: a :class:`vertebra_model.model.Segment` (the whole segment for the
     virtual mode, one without its disc for the implant mode) or anything with its
-    ``wrench(R_K6_K5, p_K6_K5, twist)``. ``share_axes`` (implant mode): the axes on
-    which the implant's share is taken over (see :meth:`target`): ``all``, or
-    ``forces`` for an articulating implant (ball and socket) that carries no
-    moment beyond its friction.
+    ``wrench(R_K6_K5, p_K6_K5, twist)``. ``share_axes`` (implant mode): how the
+    implant's share is taken over (see :meth:`target`): ``all`` six axes, or
+    ``forces`` for an articulating implant (ball and socket) that transmits
+    forces through its centre ``share_centre`` [m, K6] and no moment beyond its
+    friction: the share's moment is then that of its forces about the TCP.
     """
 
     def __init__(self, tissues, geometry, codec: Codec, mode: str = "virtual", name: str = "cylinder",
                  T_0K5: tuple[np.ndarray, np.ndarray] | None = None, coupling=None,
-                 share_axes: str = "all"):
+                 share_axes: str = "all", share_centre=None):
         if mode not in ("virtual", "implant"):
             raise InputError(f"model node: mode {mode!r} needs no model (virtual or implant)")
         self.tissues, self.g, self.codec, self.mode, self.name = tissues, geometry, codec, mode, name
@@ -242,6 +243,9 @@ class ModelNode:
         if share_axes not in SHARE_AXES:
             raise InputError(f"model node: share_axes {share_axes!r}: expected one of {', '.join(SHARE_AXES)}")
         self.share_mask = SHARE_AXES[share_axes]
+        if share_axes == "forces" and share_centre is None:
+            raise InputError("model node: share_axes 'forces' needs the implant's centre (share_centre, K6, m)")
+        self.share_centre = None if share_centre is None else np.asarray(share_centre, float)
 
     def on_state(self, payload: bytes, now: float) -> list:
         msg = _decode(self.codec, payload, "state", self.counters)
@@ -354,11 +358,16 @@ class ModelNode:
             # the tissues still act through the soft coupling. Evaluated every
             # TANGENT_EVERY cycles (one more wrench each time). DECISION: only on the
             # force axes for an articulating implant: its moment share is its friction
-            # (mu |F| R ~ 0.06 Nm, so <= 0.2 deg through K_c), and taking over the
-            # moments left the rendered facets alone against the platform's rotation
-            # (it diverged in 2.5 s).
+            # (mu |F| R ~ 0.06 Nm, so <= 0.2 deg through K_c): the share's moment is
+            # that of its forces through the implant's centre about the TCP (taking over
+            # all six axes left the rendered facets alone against the platform's
+            # rotation: it diverged in 2.5 s; masking the moments altogether left the
+            # forces' moment, 150 N x a few mm, on the coupling: 1-2 deg off).
             a = min(1.0, TANGENT_EVERY * self.dt_nominal / self.share_tau)
-            self.share += self.share_mask * a * (-self.wrench_on_platform(x) - self.share)
+            S = -self.wrench_on_platform(x)
+            if self.share_centre is not None:          # forces through the implant's centre
+                S[3:] = cross3(R @ self.share_centre, S[:3])
+            self.share += a * (S - self.share)
         self.W_v = W
         self._W_at = (self.x_v, self.load.copy())
         return self.W_v - self.D_c * twist

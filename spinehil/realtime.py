@@ -236,7 +236,8 @@ def _run(a, sess, codec: Codec) -> int:
         mode = a.mode or "virtual"
         tissues = Segment(facets=a.facets) if mode == "virtual" else Segment(facets=a.facets, disc=False)
         from spinehil.lockstep import share_axes_of
-        node = nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=share_axes_of(a.implant))
+        axes, centre = share_axes_of(a.implant)
+        node = nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=axes, share_centre=centre)
         node.takeover = a.takeover
         loop = Loop(sess, a.rig, f"model-{a.facets}", {"pose": node.on_pose, "state": node.on_state},
                     ["wrench"])

@@ -316,7 +316,8 @@ def test_implant_specimen_keeps_the_implant_damping():
     anchor = np.copy(bs.state)
     ImplantSpecimen(bs, G)
     assert np.allclose(bs.state, anchor)                # the damping probes leave its friction state
-    assert share_axes_of(bs) == "forces" and share_axes_of(ElastomericDisc()) == "all"
+    assert share_axes_of(bs)[0] == "forces" and np.allclose(share_axes_of(bs)[1], bs.centre)
+    assert share_axes_of(ElastomericDisc()) == ("all", None)
 
 
 def test_replay_rig_feeds_recorded_samples(tmp_path):
