@@ -44,13 +44,11 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             implant: str | None = None) -> dict:
     """One run; returns the summary (also written to OUT/summary.json). ``implant``
     (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen)."""
-    from spinehil.lockstep import IMPLANTS
+    from spinehil.lockstep import implant_name
     from spinehil.protocol import load_protocol
     proto = load_protocol(protocol_name)
     mode = mode or proto.mode
-    if implant is None:
-        sp = proto.specimen
-        implant = sp.type if sp is not None and sp.type in IMPLANTS else "elastomeric"
+    implant = implant_name(proto, implant)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     key = os.urandom(16).hex().encode()

@@ -82,10 +82,8 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     inst = _instants(proto)
     if not inst:
         raise InputError(f"protocol {proto.name}: no phase moves a moment axis; nothing to compare")
-    rig_implant = lockstep.implant_of(proto, implant)
-    name = implant or getattr(proto.specimen, "type", None) or "elastomeric"
-    if name not in lockstep.IMPLANTS:
-        name = "elastomeric"
+    name = lockstep.implant_name(proto, implant)
+    rig_implant = lockstep.implant_of(name=name)
     ls = lockstep.build(proto, mode="implant", implant=rig_implant, effects=Effects.parse(effects), seed=seed)
     R_0K5, p_0K5 = ls.model.R_0K5, ls.model.p_0K5
     R_ref, p_ref = _c5_in_c6(np.concatenate([ls.ctrl.g.p_EE0, np.zeros(3)]), R_0K5, p_0K5)
@@ -112,8 +110,8 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
         raise InputError(f"the implant run ended in the safe state: {ls.ctrl.guard.reason}")
 
     tissues, intact = Segment(disc=False), Segment()
-    pred_implant = lockstep.implant_of(proto, implant)
-    q_i = q_s = None
+    pred_implant = lockstep.implant_of(name=name)
+    q_s = None
     st = getattr(pred_implant, "initial_state", None)
     unl = implanted_equilibrium(tissues, pred_implant, (np.zeros(3), np.zeros(3)), state=st)
     q_i, st, prev = unl.q, unl.implant_state, unl.load

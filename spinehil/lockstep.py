@@ -145,16 +145,21 @@ def specimen_of(protocol):
 IMPLANTS = ("elastomeric", "ball_socket")
 
 
-def implant_of(protocol=None, name: str | None = None):
-    """The model implant an implant-mode run mounts on the simulated rig: ``name``, else
+def implant_name(protocol=None, name: str | None = None) -> str:
+    """Which model implant an implant-mode run mounts on the simulated rig: ``name``, else
     the protocol's ``[specimen] type`` (elastomeric or ball_socket), else the elastomeric disc."""
-    from vertebra_model.implants import BallSocketImplant, ElastomericDisc
     if name is None:
         sp = getattr(protocol, "specimen", None)
         name = sp.type if sp is not None and sp.type in IMPLANTS else "elastomeric"
     if name not in IMPLANTS:
         raise InputError(f"implant {name!r}: expected one of {', '.join(IMPLANTS)}")
-    return ElastomericDisc() if name == "elastomeric" else BallSocketImplant()
+    return name
+
+
+def implant_of(protocol=None, name: str | None = None):
+    """The model implant itself (default parameters) for :func:`implant_name`."""
+    from vertebra_model.implants import BallSocketImplant, ElastomericDisc
+    return ElastomericDisc() if implant_name(protocol, name) == "elastomeric" else BallSocketImplant()
 
 
 def share_axes_of(implant) -> tuple[str, np.ndarray | None]:

@@ -49,7 +49,7 @@ NEWTON_STEPS = 1          # at most, per cycle on the coupled virtual C6 (warm-s
 VIRTUAL_TAU = 0.005       # [s] time constant of the virtual C6 against the coupling
 TANGENT_EVERY = 4         # cycles between refreshes of one tangent column (a full one in 24 ms)
 SHARE_TAU = 0.1           # [s] implant mode: time constant of the implant-share low-pass
-SHARE_AXES = {"all": np.ones(6), "forces": np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])}
+SHARE_AXES = ("all", "forces")
 # Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
 # good sample (15 ms + one cycle), issue 5.
 DEADLINE_S = 0.015
@@ -242,7 +242,6 @@ class ModelNode:
         self.share_tau = SHARE_TAU
         if share_axes not in SHARE_AXES:
             raise InputError(f"model node: share_axes {share_axes!r}: expected one of {', '.join(SHARE_AXES)}")
-        self.share_mask = SHARE_AXES[share_axes]
         if share_axes == "forces" and share_centre is None:
             raise InputError("model node: share_axes 'forces' needs the implant's centre (share_centre, K6, m)")
         self.share_centre = None if share_centre is None else np.asarray(share_centre, float)

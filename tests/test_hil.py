@@ -287,7 +287,7 @@ def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
     f = tmp_path / "flx_implant.toml"
     f.write_text(FLX.replace('mode = "virtual"', 'mode = "implant"'))
     ls = lockstep.build(load_protocol(str(f)), implant=ElastomericDisc())
-    assert ls.model.share_mask.tolist() == [1.0] * 6
+    assert ls.model.share_centre is None                 # the disc's share on all six axes
     ls.sup.arm()
     ls.sup.start(0.0)
     ls.run(4.4)
@@ -343,3 +343,41 @@ def test_replay_rig_feeds_recorded_samples(tmp_path):
         poses.append(ctrl.pose.copy())
     assert ctrl.counters.rejected == 0 and rep.done
     assert np.allclose(poses[-1], ls.ctrl.pose, atol=1e-6)
+
+
+RAMP_HOLD_IMPLANT = '''
+name = "implant_flexion_hold"
+mode = "implant"
+frame = "segment"
+[specimen]
+type = "elastomeric"
+[preload]
+"Fz [N]" = -49.0
+"ramp [s]" = 0.5
+[[segment]]
+type = "ramp_hold"
+name = "flexion 1.8 Nm"
+"My [Nm]" = 1.8
+"ramp [s]" = 1.0
+"hold [s]" = 2.5
+"return [s]" = 0.5
+'''
+
+
+def test_implant_test_report_matches_the_implanted_statics(tmp_path):
+    """spinehil implant-test at the end of a 1.8 Nm hold: C5's rotation from the rig's strokes
+    and the implant's load from its load cells, beside the implanted and intact statics."""
+    from spinehil.implant_test import format_implant_test, implant_test
+    f = tmp_path / "hold.toml"
+    f.write_text(RAMP_HOLD_IMPLANT)
+    res = implant_test(str(f))
+    assert res["implant"] == "elastomeric"
+    r = next(r for r in res["instants"] if r["phase"].endswith("hold"))     # the end of the hold
+    assert r["axis"] == "My" and r["moment_Nm"] == pytest.approx(1.8)
+    rot = r["rotation_deg"]
+    assert rot["hil"] == pytest.approx(rot["implanted_model"], abs=0.05)
+    assert abs(rot["intact_model"] - rot["implanted_model"]) > 0.1      # the implant does change it
+    # what the load cells say the implant carries, against the implanted statics
+    assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.05)
+    assert r["implant_hil"]["moment_share"] == pytest.approx(r["implant_model"]["moment_share"], abs=0.05)
+    assert "implanted model" in format_implant_test(res)
