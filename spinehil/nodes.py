@@ -50,6 +50,8 @@ VIRTUAL_TAU = 0.005       # [s] time constant of the virtual C6 against the coup
 TANGENT_EVERY = 4         # cycles between refreshes of one tangent column (a full one in 24 ms)
 SHARE_TAU = 0.1           # [s] implant mode: time constant of the implant-share low-pass
 SHARE_AXES = ("all", "forces")
+# implant mode with an articulating implant: damping ratio of the coupling's rotations
+ARTICULATING_DAMPING_RATIO = 0.3
 # Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
 # good sample (15 ms + one cycle), issue 5.
 DEADLINE_S = 0.015
@@ -245,6 +247,14 @@ class ModelNode:
         if share_axes == "forces" and share_centre is None:
             raise InputError("model node: share_axes 'forces' needs the implant's centre (share_centre, K6, m)")
         self.share_centre = None if share_centre is None else np.asarray(share_centre, float)
+        if self.share_centre is not None:
+            # DECISION: a ball and socket has no rotational stiffness of its own and little
+            # damping, so the platform's rotation about the ball is held by the rendered
+            # tissues alone: with the 3 ms hose delay it oscillated (~5 Hz) until a limit
+            # tripped. A rendered rotational damper (0.3 of critical against the coupling
+            # and the platform's inertia; none on translations, which the ball holds) cures
+            # that; at 0.1 it already ran. (In virtual mode a damper at 0.7 destabilised.)
+            self.D_c = np.r_[np.zeros(3), 2 * ARTICULATING_DAMPING_RATIO * np.sqrt(self.K_c[3:] * 0.03)]
 
     def on_state(self, payload: bytes, now: float) -> list:
         msg = _decode(self.codec, payload, "state", self.counters)

@@ -381,3 +381,16 @@ def test_implant_test_report_matches_the_implanted_statics(tmp_path):
     assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.05)
     assert r["implant_hil"]["moment_share"] == pytest.approx(r["implant_model"]["moment_share"], abs=0.05)
     assert "implanted model" in format_implant_test(res)
+
+
+def test_ball_and_socket_implant_at_a_hold(tmp_path):
+    """The articulating implant (forces through the ball's centre, a rendered rotational
+    damper): at the end of a 1.8 Nm hold within 0.2 deg of the implanted statics."""
+    from spinehil.implant_test import implant_test
+    f = tmp_path / "hold_bs.toml"
+    f.write_text(RAMP_HOLD_IMPLANT.replace('type = "elastomeric"', 'type = "ball_socket"'))
+    res = implant_test(str(f))
+    assert res["implant"] == "ball_socket"
+    r = next(r for r in res["instants"] if r["phase"].endswith("hold"))
+    assert r["rotation_deg"]["hil"] == pytest.approx(r["rotation_deg"]["implanted_model"], abs=0.2)
+    assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.15)
