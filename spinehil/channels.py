@@ -100,6 +100,22 @@ class Channels:
         return len(next(iter(self.data.values()))) if self.data else 0
 
 
+def parse_header(keys, where: str) -> tuple[list[str], list[float], list[str]]:
+    """Header entries ``name [unit]`` -> (names, SI factors, units); errors name the entry."""
+    names, factors, units = [], [], []
+    for col, key in enumerate(keys):
+        try:
+            name, unit = split_key(key)
+        except ParameterError as exc:
+            raise InputError(f"{where}: header column {col + 1} ({key!r}): {exc}") from None
+        if name in names:
+            raise InputError(f"{where}: channel {name!r} appears twice in the header")
+        factors.append(unit_factor(name, unit, where))
+        names.append(name)
+        units.append(unit)
+    return names, factors, units
+
+
 def read_csv(path: str | Path) -> Channels:
     """Read a channel CSV (header of ``name [unit]``), converting every column to SI."""
     path = Path(path)
@@ -111,16 +127,7 @@ def read_csv(path: str | Path) -> Channels:
         raise InputError(f"{where}: cannot read: {exc}") from None
     if len(rows) < 2:
         raise InputError(f"{where}: needs a header line and at least one data line")
-    names, factors = [], []
-    for col, key in enumerate(rows[0]):
-        try:
-            name, unit = split_key(key)
-        except ParameterError as exc:
-            raise InputError(f"{where}: header column {col + 1}: {exc}") from None
-        if name in names:
-            raise InputError(f"{where}: channel {name!r} appears twice in the header")
-        factors.append(unit_factor(name, unit, where))
-        names.append(name)
+    names, factors, _ = parse_header(rows[0], where)
     values = np.empty((len(rows) - 1, len(names)))
     for i, row in enumerate(rows[1:], start=2):
         if len(row) != len(names):

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spinehil.channels import Channels, read_csv, unit_factor
-from spinehil.errors import InputError, ParameterError
+from spinehil.channels import Channels, parse_header, read_csv
+from spinehil.errors import InputError
 from spinehil.units import split_key
 
 MIN_SAMPLES = 1000          # fewer cannot be split into fitting and held-out blocks
@@ -121,16 +121,10 @@ def _load_mat(path: Path) -> Channels:
     else:
         raise InputError(f"{where}: expected variables 'data' + 'header', or one variable per "
                          f"channel + 'units' (the CSV header); found {', '.join(k for k in m if not k.startswith('__'))}")
+    names, factors, unit_list = parse_header(list(cols), where)
     out, units = {}, {}
     n = None
-    for h, v in cols.items():
-        try:
-            name, unit = split_key(h)
-        except ParameterError as exc:
-            raise InputError(f"{where}: header {h!r}: {exc}") from None
-        if name in out:
-            raise InputError(f"{where}: channel {name!r} appears twice")
-        f = unit_factor(name, unit, where)
+    for name, f, unit, v in zip(names, factors, unit_list, cols.values()):
         if n is not None and len(v) != n:
             raise InputError(f"{where}: channel {name!r} has {len(v)} samples, the others {n} (misaligned)")
         n = len(v)

@@ -32,6 +32,7 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl.actuator_model import GAMMA, S_SCALE_M, ActuatorModel, grid_cell
+from platform_ctrl.control_kernels import _horner
 from spinehil.channels import channel_dimension
 from spinehil.errors import InputError, SolverError
 from spinehil.files import write_atomic
@@ -121,15 +122,6 @@ def multisine(t: np.ndarray, freqs_Hz, amps, phases) -> tuple[np.ndarray, np.nda
         x += a * np.sin(w * t + ph)
         dx += a * w * np.cos(w * t + ph)
     return x, dx
-
-
-@njit(cache=True)
-def _horner(c, x):
-    """sum c[k] x^k (c ascending)."""
-    y = 0.0
-    for k in range(len(c) - 1, -1, -1):
-        y = y * x + c[k]
-    return y
 
 
 @njit(cache=True)
