@@ -44,7 +44,13 @@ G = 9.81
 # against the platform's 5 kg / 0.03 kg m^2. DECISION: measured stable with
 # margin on the simulated rig (docs/hil.md reports the margin).
 COUPLING_STIFFNESS = np.array([20e3, 20e3, 20e3, 20.0, 20.0, 20.0])
-COUPLING_DAMPING_RATIO = 0.0
+# DECISION (this session): 0.3, on the twist low-passed at DAMPER_CUTOFF_HZ. With no
+# damper the virtual specimen was damped only by the muscles' hysteresis: with the
+# plant's effects off a 1.9 Hz rocking grew from 1 to 7 deg in 10 s; an unfiltered
+# damper at 0.3 settled that but destabilised the loop with the effects on (at 0.7 a
+# 13 Hz oscillation grew in 0.1 s); band-limited it does neither (docs/hil.md).
+COUPLING_DAMPING_RATIO = 0.3
+DAMPER_CUTOFF_HZ = 5.0
 NEWTON_STEPS = 1          # at most, per cycle on the coupled virtual C6 (warm-started)
 VIRTUAL_TAU = 0.005       # [s] time constant of the virtual C6 against the coupling
 TANGENT_EVERY = 4         # cycles between refreshes of one tangent column (a full one in 24 ms)
@@ -234,6 +240,7 @@ class ModelNode:
         self.K_c = k_c.copy()
         self.D_c = 2 * COUPLING_DAMPING_RATIO * np.sqrt(k_c * np.array([5.0] * 3 + [0.03] * 3))
         self.x_v = None
+        self.twist_f = np.zeros(6)     # the twist, low-passed at DAMPER_CUTOFF_HZ (the damper's input)
         self.dt_nominal = 1e-3
         self.K_t = np.zeros((6, 6))
         self.k_col = 0
@@ -293,9 +300,11 @@ class ModelNode:
         coupling (Colgate's: a spring-damper K_c, D_c between the measured TCP and
         a quasi-static virtual C6 x_v): W(x_v) + K_c (x - x_v) = 0, one Newton step
         per cycle with the tangent of W refreshed one column every 4 cycles, and the
-        legs exert W(x_v) - D_c twist (D_c = 0 by default: rendered through the
-        lagging force loop a damper destabilised it). At rest x = x_v, so static poses and loads
-        are the segment's exactly; the coupling only softens the dynamics.
+        legs exert W(x_v) - D_c twist_f (D_c at 0.3 of critical against K_c and the
+        platform's mass and inertia, on the twist low-passed at 5 Hz: unfiltered, through
+        the lagging force loop, a damper destabilised it). At rest x = x_v and the
+        twist is zero, so static poses and loads are the segment's exactly; the
+        coupling only softens the dynamics.
         """
         from platform_ctrl.plant import _log_so3
         R, p = ks.pose_matrix(pose)
@@ -379,7 +388,9 @@ class ModelNode:
             self.share += a * (S - self.share)
         self.W_v = W
         self._W_at = (self.x_v, self.load.copy())
-        return self.W_v - self.D_c * twist
+        a = self.dt_nominal / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + self.dt_nominal)
+        self.twist_f = self.twist_f + a * (np.asarray(twist, float) - self.twist_f)
+        return self.W_v - self.D_c * self.twist_f
 
     def on_pose(self, payload: bytes, now: float) -> list:
         msg = _decode(self.codec, payload, "pose", self.counters)

@@ -320,6 +320,22 @@ def test_implant_specimen_keeps_the_implant_damping():
     assert share_axes_of(ElastomericDisc()) == ("all", None)
 
 
+def test_virtual_specimen_is_stable_without_the_muscles_hysteresis(tmp_path):
+    """With the plant's effects off nothing but the loop damps the virtual specimen: without
+    the band-limited coupling damper a 1.9 Hz rocking grew (0.83 deg at 4.4 s, 7 deg at 10 s)."""
+    from platform_ctrl.plant import Effects
+    from spinehil import lockstep
+    f = tmp_path / "flx.toml"
+    f.write_text(FLX)
+    ls = lockstep.build(load_protocol(str(f)), effects=Effects.none())
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    seen = []
+    ls.run(4.4, lambda l: seen.append(-np.degrees(l.ctrl.pose[4] - l.ctrl.pose0[4])) if l.k >= 3400 else None)
+    assert ls.ctrl.guard.reason is None
+    assert min(seen) > 2.4 and max(seen) < 2.9          # the statics: 2.56 deg; no rocking
+
+
 def test_replay_rig_feeds_recorded_samples(tmp_path):
     """--rig replay: a channel CSV (as the recorder exports) drives the controller."""
     from spinehil.nodes import ReplayRigNode
