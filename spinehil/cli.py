@@ -320,10 +320,9 @@ def cmd_residual(args) -> int:
 def cmd_demo(args) -> int:
     """The main job: a full HIL run over Zenoh on the simulated rig (docs/hil.md)."""
     args.protocol = "demo_wrench"
-    args.mode, args.rig, args.replay, args.facets = None, "sim", None, "cylinder"
+    args.mode, args.rig, args.replay, args.facets, args.implant = None, "sim", None, "cylinder", None
     cmd_run(args)      # the summary says whether the run ended in the safe state
     return 0
-
 
 
 def cmd_run(args) -> int:

@@ -410,3 +410,20 @@ def test_ball_and_socket_implant_at_a_hold(tmp_path):
     r = next(r for r in res["instants"] if r["phase"].endswith("hold"))
     assert r["rotation_deg"]["hil"] == pytest.approx(r["rotation_deg"]["implanted_model"], abs=0.2)
     assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.15)
+
+
+def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):
+    """The CLI wiring of `spinehil demo` and `spinehil run` (the processes themselves are
+    tested in test_hil_processes): every option reaches run_hil."""
+    import spinehil.hil
+    from spinehil import cli
+    calls = []
+
+    def fake(protocol, out, **kw):
+        calls.append((protocol, out, kw))
+        return {"wall_s": 0.0, "processes": {}}
+    monkeypatch.setattr(spinehil.hil, "run_hil", fake)
+    assert cli.main(["demo", "--out", str(tmp_path / "d")]) == 0
+    assert calls[-1][0] == "demo_wrench" and calls[-1][2]["implant"] is None
+    assert cli.main(["run", "implant_siskey", "--implant", "ball_socket", "--out", str(tmp_path / "r")]) == 0
+    assert calls[-1][2]["implant"] == "ball_socket" and calls[-1][2]["mode"] == "implant"
