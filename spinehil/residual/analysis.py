@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from spinehil.residual.baselines import Baseline, Output, smooth_derivative
+from spinehil.residual.baselines import Baseline, Output
 from spinehil.residual.effects import EFFECTS, Effect, applicable, hyper_unit
 
 FIT_FRACTION = 0.7
@@ -401,8 +401,3 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
     return {"fit": fit, "held_out": ho, "found": found, "rounds": rounds, "stop": stop,
             "initial_noise": initial_noise, "final_noise": final_noise, "structured": structured,
             "detectors": det, "detectors_before": det_before, "before": before, "chans": chans, "sigma": sigma, "excluded": excluded}
-
-
-def rates(base: Baseline, chans: dict) -> dict:
-    """d yhat / dt of each channel (an explanatory variable for delays)."""
-    return {k: smooth_derivative(c.yhat, base.dt) for k, c in chans.items()}

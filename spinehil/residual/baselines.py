@@ -179,6 +179,8 @@ def _actuator(data: Dataset, models) -> Baseline:
         outs[f"Q{i}"] = Output(f"Q{i}", Q, Qhat, "N", 1.0, s_loo, sdot, "force", None, i, Qfeat)
         sig.update({f"u{i}": u, f"s{i}": s, f"ds{i}/dt": sdot, f"p{i}": p,
                     f"dp{i}/dt": smooth_derivative(p, dt)})
+    if "psup" in data.ch:
+        sig["psup"] = data["psup"]
     return Baseline("actuator", t, dt, outs, sig, model_files=files)
 
 
