@@ -34,9 +34,8 @@ from typing import Callable
 import numpy as np
 
 from platform_ctrl.actuator_model import S_SCALE_M, ActuatorModel, ForcePolynomial, _design
-from spinehil.channels import read_csv
+from spinehil.channels import read_csv, write_csv
 from spinehil.errors import InputError
-from spinehil.files import write_atomic
 
 DATA_DIR = Path(__file__).parent / "data"
 
@@ -146,7 +145,7 @@ def psf_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.0,
     region is measured and rejected afterwards (:func:`linear_branch`).
 
     Returns channels ``t`` [s], ``u{i}`` [V], ``p{i}`` [Pa], ``s{i}`` [m],
-    ``Q{i}`` [N]; with ``csv_path`` also writes them (:func:`write_channels_csv`).
+    ``Q{i}`` [N]; with ``csv_path`` also writes them (:func:`spinehil.channels.write_csv`).
     """
     strokes = stroke_grid() if strokes_m is None else np.asarray(strokes_m, float)
     steps = round(_check_positive("hold_s", hold_s) / SAMPLE_TIME_S)
@@ -166,7 +165,7 @@ def psf_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.0,
             progress(f"p,s,F: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(strokes)})")
     data = rec.channels()
     if csv_path:
-        write_channels_csv(csv_path, data)
+        write_csv(data, csv_path)
     return data
 
 
@@ -207,24 +206,8 @@ def voltage_step_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 
             progress(f"voltage steps: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(plan)})")
     data = rec.channels()
     if csv_path:
-        write_channels_csv(csv_path, data)
+        write_csv(data, csv_path)
     return data
-
-
-def write_channels_csv(path: str | Path, data: dict[str, np.ndarray]) -> None:
-    """Write a record as a channel CSV: ``t [s],u1 [V],p1 [bar],s1 [mm],Q1 [N],...`` (atomic)."""
-    units = {"t": ("s", 1.0, "%.4f"), "u": ("V", 1.0, "%.6f"), "p": ("bar", 1e-5, "%.6f"),
-             "s": ("mm", 1e3, "%.5f"), "Q": ("N", 1.0, "%.4f")}
-    names = list(data)
-    cols, header, fmts = [], [], []
-    for name in names:
-        unit, factor, fmt = units[name[0]]
-        cols.append(np.asarray(data[name], float) * factor)
-        header.append(f"{name} [{unit}]")
-        fmts.append(fmt)
-    table = np.column_stack(cols)
-    write_atomic(path, lambda tmp: np.savetxt(tmp, table, fmt=fmts, delimiter=",",
-                                              header=",".join(header), comments=""))
 
 
 # ------------------------------------------------------------------ reading a record

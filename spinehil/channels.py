@@ -28,13 +28,16 @@ error that names the file, the line and the channel.
 from __future__ import annotations
 
 import csv
+import math
 import re
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from spinehil.errors import InputError, ParameterError
+from spinehil.files import write_atomic
 from spinehil.units import UNITS, parse_finite, split_key
 
 # unit conversions beyond spinehil.units for channels
@@ -136,3 +139,46 @@ def read_csv(path: str | Path) -> Channels:
             values[i - 2, j] = parse_finite(cell, f"{where}: line {i}, channel {names[j]!r}") * factors[j]
     units = {n: split_key(k)[1] for n, k in zip(names, rows[0])}
     return Channels({n: values[:, j] for j, n in enumerate(names)}, units, where)
+
+
+# units and resolution a record is written in, per dimension
+_CSV_UNITS = {
+    "time": ("s", 1.0, "%.5f"),
+    "voltage": ("V", 1.0, "%.6f"),
+    "pressure": ("bar", 1e-5, "%.7f"),
+    "length": ("mm", 1e3, "%.7f"),
+    "angle": ("deg", 180.0 / math.pi, "%.7f"),
+    "force": ("N", 1.0, "%.5f"),
+    "moment": ("Nm", 1.0, "%.7f"),
+}
+
+
+def write_csv(channels: Mapping[str, Iterable[float]], path: str | Path) -> None:
+    """Write SI channels as a channel CSV in human units, atomically.
+
+    Header ``t [s],u1 [V],p1 [bar],s1 [mm],Q1 [N]`` (pose in mm and deg,
+    forces in N, moments in Nm), columns in the dict's order; readable by
+    :func:`spinehil.channels.read_csv` (which converts back to SI). Resolution:
+    1e-5 s, 1e-6 V, 1e-7 bar, 1e-7 mm, 1e-7 deg, 1e-5 N, 1e-7 Nm. Unknown
+    channels, unequal lengths or non-finite samples are an :class:`InputError`.
+    """
+    names = list(channels)
+    if not names:
+        raise InputError("write_csv: no channels")
+    cols, header, fmts = [], [], []
+    for name in names:
+        dim = channel_dimension(name)
+        if dim is None:
+            raise InputError(f"write_csv: unknown channel {name!r}")
+        unit, factor, fmt = _CSV_UNITS[dim]
+        x = np.asarray(channels[name], dtype=float).ravel()
+        if not np.all(np.isfinite(x)):
+            raise InputError(f"write_csv: channel {name!r} has non-finite samples")
+        cols.append(x * factor)
+        header.append(f"{name} [{unit}]")
+        fmts.append(fmt)
+    if len({len(c) for c in cols}) != 1:
+        raise InputError(f"write_csv: channels differ in length ({sorted({len(c) for c in cols})})")
+    table = np.column_stack(cols)
+    write_atomic(path, lambda tmp: np.savetxt(tmp, table, fmt=fmts, delimiter=",",
+                                              header=",".join(header), comments=""))

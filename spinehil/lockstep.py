@@ -222,19 +222,8 @@ class ImplantSpecimen:
     def _w(self, x: np.ndarray, tcp_twist: np.ndarray | None = None) -> np.ndarray:
         """The implant's wrench on the platform (C6 side) at TCP displacement x [m, rad]
         and TCP twist [m/s, rad/s, K0] (None: static), at the TCP, K0 axes."""
-        from platform_ctrl.kinetostatics import _exp_so3
-        from spinehil.nodes import transport_K5_to_K6
-        R = _exp_so3(np.ascontiguousarray(x[3:]))
-        p = self.p_ref + x[:3]
-        R65 = R.T @ self.R_0K5
-        p65 = R.T @ (self.p_0K5 - p)
-        tw = None
-        if tcp_twist is not None:            # K5 is fixed, K6 moves with the TCP (as ModelNode)
-            v, om = tcp_twist[:3], tcp_twist[3:]
-            tw = np.concatenate([-R.T @ (v + np.cross(om, self.p_0K5 - p)), -R.T @ om])
-        w5 = self.implant.wrench(np.ascontiguousarray(R65), p65, tw)
-        w6 = -transport_K5_to_K6(w5, p65)            # on C6 = on the platform
-        return np.concatenate([R @ w6[:3], R @ w6[3:]])
+        from spinehil.nodes import wrench_on_tcp
+        return wrench_on_tcp(self.implant.wrench, x, tcp_twist, self.p_ref, self.R_0K5, self.p_0K5)
 
     def update(self, R, p, twist):
         from platform_ctrl.plant import _log_so3

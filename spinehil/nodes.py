@@ -120,6 +120,29 @@ def transport_K5_to_K6(w5: np.ndarray, p_65: np.ndarray) -> np.ndarray:
     return np.concatenate([F, M + cross3(p_65, F)])
 
 
+def wrench_on_tcp(wrench, x: np.ndarray, twist: np.ndarray | None, p_EE0: np.ndarray, R_0K5: np.ndarray,
+                  p_0K5: np.ndarray, load_5: np.ndarray | None = None) -> np.ndarray:
+    """What a C5-C6 element puts on C6 (the platform) at TCP displacement x = [dp (m), rotation
+    vector (rad)] from the neutral TCP p_EE0 and TCP twist [m/s, rad/s, K0] (None: static), at
+    the TCP in K0 axes [N, Nm]. ``wrench(R_K6_K5, p_K6_K5, twist)`` is the element's wrench on C5
+    about K5 (K6 axes), K5 fixed in K0 at (R_0K5, p_0K5); ``load_5`` a load on C5 added to it."""
+    from platform_ctrl.kinetostatics import _exp_so3
+    R = _exp_so3(np.ascontiguousarray(x[3:]))
+    p = p_EE0 + x[:3]
+    R65 = R.T @ R_0K5
+    p65 = R.T @ (p_0K5 - p)
+    tw = None
+    if twist is not None:
+        v, om = twist[:3], twist[3:]
+        # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
+        tw = np.concatenate([-R.T @ (v + cross3(om, p_0K5 - p)), -R.T @ om])
+    w5 = wrench(np.ascontiguousarray(R65), p65, tw)
+    if load_5 is not None:
+        w5 = w5 + load_5
+    w6 = -transport_K5_to_K6(w5, p65)            # on C6 = on the platform, about the TCP
+    return np.concatenate([R @ w6[:3], R @ w6[3:]])
+
+
 # ------------------------------------------------------------------ rig
 
 class RigNode:
@@ -272,19 +295,7 @@ class ModelNode:
     def wrench_on_platform(self, x: np.ndarray, twist: np.ndarray | None = None) -> np.ndarray:
         """W(x): what tissues and protocol load put on C6 (the platform) at TCP displacement
         x = [dp (m), rotation vector (rad)] from neutral, at the TCP in K0 axes."""
-        from platform_ctrl.kinetostatics import _exp_so3
-        R = _exp_so3(np.ascontiguousarray(x[3:]))
-        p = self.g.p_EE0 + x[:3]
-        R65 = R.T @ self.R_0K5
-        p65 = R.T @ (self.p_0K5 - p)
-        tw = None
-        if twist is not None:
-            v, om = twist[:3], twist[3:]
-            # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
-            tw = np.concatenate([-R.T @ (v + cross3(om, self.p_0K5 - p)), -R.T @ om])
-        w5 = self.tissues.wrench(np.ascontiguousarray(R65), p65, tw)
-        w6 = -transport_K5_to_K6(w5 + self.load, p65)
-        return np.concatenate([R @ w6[:3], R @ w6[3:]])
+        return wrench_on_tcp(self.tissues.wrench, x, twist, self.g.p_EE0, self.R_0K5, self.p_0K5, self.load)
 
     def _tangent_column(self, j: int) -> None:
         h = 2e-6 if j < 3 else 2e-5

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+from spinehil.channels import write_csv
 from spinehil.errors import InputError
 from spinehil.residual import synth
 from spinehil.residual.report import run
@@ -22,7 +23,7 @@ def _analyse(tmp_path, kind, effects, seed=3, **kw):
     gen = synth.actuator_data if kind == "actuator" else synth.vertebra_data
     ch, truth = gen(effects=effects, seed=seed, **kw)
     f = tmp_path / f"{kind}.csv"
-    synth.write_csv(ch, f)                      # the tool sees only the file
+    write_csv(ch, f)                      # the tool sees only the file
     rep, res, base = run(str(f), kind)
     return rep, truth
 
@@ -104,7 +105,7 @@ def test_cli_json_report_and_augmented_model_round_trip(tmp_path):
     from platform_ctrl.actuator_model import ActuatorModel
     ch, _ = synth.actuator_data(effects=["transport_delay"], seed=5)
     f = tmp_path / "delay.csv"
-    synth.write_csv(ch, f)
+    write_csv(ch, f)
     js = tmp_path / "r.json"
     out = subprocess.run([sys.executable, "-m", "spinehil.cli", "residual", str(f), "--model", "actuator",
                           "--json", str(js), "--report", str(tmp_path / "rep"), "--quiet"],
@@ -235,7 +236,7 @@ def test_effect_outside_the_library_is_located(tmp_path):
     ch, _ = synth.actuator_data(effects=[], seed=3)
     ch["Q1"] = ch["Q1"] + np.where(ch["p1"] > 3.5e5, 8.0, 0.0)
     f = tmp_path / "outside.csv"
-    synth.write_csv(ch, f)
+    write_csv(ch, f)
     rep, _, _ = run(str(f), "actuator")
     assert rep["verdict"] != "no missing effect"
     assert rep["located_before"]["Q1"]["regime"][0]["signal"] == "p1"
@@ -248,7 +249,7 @@ def test_platform_effect_is_found(tmp_path, effect, name):
     miscalibrated load cell."""
     ch, _ = synth.platform_data(effects=[effect], seed=4)
     f = tmp_path / "platform.csv"
-    synth.write_csv(ch, f)
+    write_csv(ch, f)
     rep, _, _ = run(str(f), "platform")
     assert rep["effects"][0]["name"] == name
     assert max(_reduction(rep, name).values()) >= TARGET
@@ -257,6 +258,6 @@ def test_platform_effect_is_found(tmp_path, effect, name):
 def test_platform_null_case(tmp_path):
     ch, _ = synth.platform_data(effects=[], seed=4)
     f = tmp_path / "platform.csv"
-    synth.write_csv(ch, f)
+    write_csv(ch, f)
     rep, _, _ = run(str(f), "platform")
     assert rep["verdict"] == "no missing effect"

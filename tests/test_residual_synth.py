@@ -8,7 +8,8 @@ import pytest
 from spinehil.channels import channel_dimension, read_csv
 from spinehil.errors import InputError
 from spinehil.residual import synth
-from spinehil.residual.synth import VERTEBRA_NOISE, actuator_data, pose_from_displacement, vertebra_data, write_csv
+from spinehil.channels import write_csv
+from spinehil.residual.synth import VERTEBRA_NOISE, actuator_data, pose_from_displacement, vertebra_data
 from vertebra_model.model import Segment
 
 DT = 1e-3

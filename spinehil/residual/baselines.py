@@ -172,8 +172,9 @@ def _actuator(data: Dataset, models) -> Baseline:
         Qfeat = m.force_series(s_loo, smooth_loo(p, dt))
         if aug:
             phat = apply_output(aug.get(f"p{i}", {}).get("output", []), phat, _ctx(t, s_loo, sdot, phat, phat))
+            Q_model = Qhat
             Qhat = apply_output(aug.get(f"Q{i}", {}).get("output", []), Qhat, _ctx(t, s_loo, sdot, Qhat, Qfeat))
-            Qfeat = Qfeat + (Qhat - m.force_series(s, p))
+            Qfeat = Qfeat + (Qhat - Q_model)
         # features see the leave-one-out smoothed stroke and pressure (smooth_loo)
         outs[f"p{i}"] = Output(f"p{i}", p, phat, "bar", 1e-5, s_loo, sdot, "pressure", resim, i, phat)
         outs[f"Q{i}"] = Output(f"Q{i}", Q, Qhat, "N", 1.0, s_loo, sdot, "force", None, i, Qfeat)
@@ -199,8 +200,7 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
     # residual (the noise level is estimated as if it were; a smoothed pose gives coloured
     # noise, which the search then "explains"). Through the segment's stiffness (up to
     # ~1 kN/mm axially) each micrometre of pose noise is ~1 N of predicted-wrench noise.
-    d_raw = np.stack([data[c] for c in POSE], axis=1)
-    d = d_raw
+    d = np.stack([data[c] for c in POSE], axis=1)
     r0 = seg.params.r_K6_K5
     def wrench(dk):
         R = bryant_matrix(dk[3:]) @ seg.R0

@@ -42,6 +42,11 @@ def run(path: str, model: str, models: str | None = None, key_file: str | None =
     return summarise(res, base, model, ds), res, base
 
 
+def _gain(c: dict) -> float:
+    """How many times an effect lowered a channel's held-out RMS (its report entry)."""
+    return c["rms_before"] / max(c["rms_after"], 1e-300)
+
+
 def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r ** 2)))
 
@@ -56,19 +61,18 @@ def summarise(res: dict, base: baselines.Baseline, model: str, ds) -> dict:
     excess = {k: _rms(res["before"][k][ho]) / sig[k] for k in chans}
     top = max(excess, key=excess.get)
     if res["found"]:
-        tops = max(res["found"][0]["channels"].items(), key=lambda kv: kv[1]["rms_before"] / max(kv[1]["rms_after"], 1e-300))
-        top = tops[0]
+        top = max(res["found"][0]["channels"].items(), key=lambda kv: _gain(kv[1]))[0]
     effects = []
     for f in res["found"]:
         params: dict = {}
         e = EFFECTS[f["name"]]
-        for cn, c in sorted(f["channels"].items(), key=lambda kv: -kv[1]["rms_before"] / max(kv[1]["rms_after"], 1e-300)):
+        for cn, c in sorted(f["channels"].items(), key=lambda kv: -_gain(kv[1])):
             if c.get("hyper_key"):
                 key = c["hyper_key"].replace(" [", "_").replace("]", "").replace("/", "_per_")
                 key = {"delay_s": "delay_s", "tau_s": "tau_s", "f_Hz": "f_Hz"}.get(key, key)
                 params.setdefault(key, c["hyper"])
         params["coefficients"] = {cn: c["coefficients"] for cn, c in f["channels"].items()}
-        main = max(f["channels"].values(), key=lambda c: c["rms_before"] / max(c["rms_after"], 1e-300))
+        main = max(f["channels"].values(), key=_gain)
         conf = main["confidence"]                 # on the channel it explains best (per channel below)
         effects.append({"name": f["name"], "parameters": params, "explained_fraction": f["explained_fraction"],
                         "confidence": conf, "score": f["score"], "explanatory": e.explanatory,

@@ -18,14 +18,14 @@ Effects are given by name, with optional parameters:
 ``effects=["drift", ("transport_delay", {"delay_s": 0.02})]`` (a comma
 separated string works too). They are implemented physically in the
 simulated plant or sensor (a delayed valve, a Dahl friction state, a Maxwell
-element ...), not as regression features. :func:`write_csv` writes a record
-as a human-unit channel CSV that :func:`spinehil.channels.read_csv` reads.
+element ...), not as regression features. :func:`spinehil.channels.write_csv`
+writes a record as a human-unit channel CSV that :func:`spinehil.channels.read_csv` reads.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +33,7 @@ from numba import njit
 
 from platform_ctrl.actuator_model import GAMMA, S_SCALE_M, ActuatorModel, grid_cell
 from platform_ctrl.control_kernels import _horner
-from spinehil.channels import channel_dimension
 from spinehil.errors import InputError, SolverError
-from spinehil.files import write_atomic
 
 IDENTIFIED_DIR = Path(__file__).resolve().parents[2] / "platform_ctrl" / "params" / "identified"
 
@@ -628,17 +626,6 @@ def vertebra_data(effects=(), duration_s: float = 60.0, seed: int = 0, noise: bo
 # ====================================================================== files
 
 # dimension -> (unit written, factor from SI, format)
-_CSV_UNITS = {
-    "time": ("s", 1.0, "%.5f"),
-    "voltage": ("V", 1.0, "%.6f"),
-    "pressure": ("bar", 1e-5, "%.7f"),
-    "length": ("mm", 1e3, "%.7f"),
-    "angle": ("deg", 180.0 / math.pi, "%.7f"),
-    "force": ("N", 1.0, "%.5f"),
-    "moment": ("Nm", 1.0, "%.7f"),
-}
-
-
 PLATFORM_EFFECTS = {
     "viscous": {"b_N_s_per_m": 400.0, "b_Nm_s_per_rad": 4.0},      # joint friction felt at the TCP
     "sensor_gain": {"gain": 1.03, "offset_N": 1.5, "offset_Nm": 0.05},
@@ -698,35 +685,3 @@ def platform_data(effects=(), duration_s: float = 60.0, seed: int = 0, noise: bo
     for j, name in enumerate(("Fx", "Fy", "Fz", "Mx", "My", "Mz")):
         ch[name] = W_read[:, j] + nz(PLATFORM_NOISE["force" if j < 3 else "moment"], n)
     return ch, {"kind": "platform", "effects": fx, "pose": pose, "W_model": W}
-
-
-def write_csv(channels: Mapping[str, Iterable[float]], path: str | Path) -> None:
-    """Write SI channels as a channel CSV in human units, atomically.
-
-    Header ``t [s],u1 [V],p1 [bar],s1 [mm],Q1 [N]`` (pose in mm and deg,
-    forces in N, moments in Nm), columns in the dict's order; readable by
-    :func:`spinehil.channels.read_csv` (which converts back to SI). Resolution:
-    1e-5 s, 1e-6 V, 1e-7 bar, 1e-7 mm, 1e-7 deg, 1e-5 N, 1e-7 Nm. Unknown
-    channels, unequal lengths or non-finite samples are an :class:`InputError`.
-    (``platform_ctrl.identification.write_channels_csv`` knows only t/u/p/s/Q.)
-    """
-    names = list(channels)
-    if not names:
-        raise InputError("write_csv: no channels")
-    cols, header, fmts = [], [], []
-    for name in names:
-        dim = channel_dimension(name)
-        if dim is None:
-            raise InputError(f"write_csv: unknown channel {name!r}")
-        unit, factor, fmt = _CSV_UNITS[dim]
-        x = np.asarray(channels[name], dtype=float).ravel()
-        if not np.all(np.isfinite(x)):
-            raise InputError(f"write_csv: channel {name!r} has non-finite samples")
-        cols.append(x * factor)
-        header.append(f"{name} [{unit}]")
-        fmts.append(fmt)
-    if len({len(c) for c in cols}) != 1:
-        raise InputError(f"write_csv: channels differ in length ({sorted({len(c) for c in cols})})")
-    table = np.column_stack(cols)
-    write_atomic(path, lambda tmp: np.savetxt(tmp, table, fmt=fmts, delimiter=",",
-                                              header=",".join(header), comments=""))
