@@ -38,7 +38,7 @@ import pinocchio as pin
 from numba import njit
 
 from spinehil.errors import InputError, SolverError
-from vertebra_model.kernels import cross
+from vertebra_model.kernels import cross, skew
 from vertebra_model.model import L_CHAR, ExternalLoad, Segment
 from vertebra_model.statics import MAX_ROTATION_RAD, MAX_TRANSLATION_M, load_curve, solve_equilibrium
 
@@ -70,15 +70,6 @@ NEWTON_TOL = 1e-10
 # ----------------------------------------------------------------- small helpers
 
 @njit(cache=True)
-def _skew(a):
-    S = np.zeros((3, 3))
-    S[0, 1], S[0, 2] = -a[2], a[1]
-    S[1, 0], S[1, 2] = a[2], -a[0]
-    S[2, 0], S[2, 1] = -a[1], a[0]
-    return S
-
-
-@njit(cache=True)
 def so3_log(Q):
     """Rotation vector theta [rad] of a rotation matrix, Q = exp([theta]x); NaN within 1e-6 rad of pi."""
     c = min(1.0, max(-1.0, 0.5 * (Q[0, 0] + Q[1, 1] + Q[2, 2] - 1.0)))
@@ -99,7 +90,7 @@ def so3_log(Q):
 def so3_exp(theta):
     """Rodrigues: the rotation matrix of a rotation vector [rad]."""
     a = math.sqrt(theta[0] * theta[0] + theta[1] * theta[1] + theta[2] * theta[2])
-    S = _skew(theta)
+    S = skew(theta)
     if a < 1e-8:
         return np.eye(3) + S + 0.5 * (S @ S)
     return np.eye(3) + (math.sin(a) / a) * S + ((1.0 - math.cos(a)) / (a * a)) * (S @ S)
@@ -109,7 +100,7 @@ def so3_exp(theta):
 def so3_left_jacobian_inv(theta):
     """J_l^-1(theta): log(exp(dphi) exp(theta)) = theta + J_l^-1 dphi + O(dphi^2) (spatial dphi, K6 axes)."""
     a = math.sqrt(theta[0] * theta[0] + theta[1] * theta[1] + theta[2] * theta[2])
-    S = _skew(theta)
+    S = skew(theta)
     if a < 1e-4:
         coef = 1.0 / 12.0 + a * a / 720.0
     else:
