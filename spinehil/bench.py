@@ -198,3 +198,35 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
         out["protocols"][name] = {"runs": rows, "margin": max(ok) if ok else 0.0,
                                   "stable_at_default": bool(rows and rows[0]["stable"])}
     return out
+
+
+def timer_floor(seconds: float, period: float = 1e-3) -> dict[str, Any]:
+    """What this machine gives a bare 1 kHz loop: sleep to each absolute period end for
+    ``seconds`` and report the gaps between wake-ups (p50, p99, max [ms]) and the
+    fraction over 2 ms, the same count ``bench loop`` makes of the control periods.
+    Run beside a HIL run it says how much of the loop's misses the machine itself
+    causes (a descheduled virtual CPU stalls every process alike)."""
+    n = max(2, int(round(seconds / period)))
+    gaps = np.empty(n)
+    clock = time.perf_counter
+    nxt = prev = clock()
+    for i in range(n):
+        nxt += period
+        rest = nxt - clock()
+        if rest > 0:
+            time.sleep(rest)
+        t = clock()
+        gaps[i] = t - prev
+        prev = t
+    g = gaps[1:] * 1e3
+    return {"seconds": seconds, "gap_ms_p50": float(np.median(g)), "gap_ms_p99": float(np.percentile(g, 99)),
+            "gap_ms_max": float(g.max()), "miss_fraction": float(np.mean(g > 2.0)),
+            "gaps_over_10ms": int(np.sum(g > 10.0))}
+
+
+if __name__ == "__main__":          # python -m spinehil.bench floor SECONDS: the timer floor as JSON
+    import json
+    import sys
+    if len(sys.argv) != 3 or sys.argv[1] != "floor":
+        sys.exit("usage: python -m spinehil.bench floor SECONDS")
+    print(json.dumps(timer_floor(float(sys.argv[2]))))

@@ -206,24 +206,47 @@ def load_models(folder: str | None) -> list:
 def _bench_loop(args) -> int:
     """60 s of the virtual-specimen loop at 1 kHz over Zenoh (rig, controller, model,
     supervisor, recorder as processes): latency, deadline misses, achieved rate."""
+    import subprocess
     import tempfile
 
     from spinehil.bench import machine
     from spinehil.hil import run_hil
 
     out = args.out or tempfile.mkdtemp(prefix="spinehil_bench_loop_")
-    res = run_hil("pure_moment_flexext", out, mode="virtual", progress=True, deadline_ms=100.0)
+    # beside the run, a bare 1 kHz sleep loop: the misses this machine causes by itself
+    floor = subprocess.Popen([sys.executable, "-m", "spinehil.bench", "floor", "50"],
+                             stdout=subprocess.PIPE, text=True)
+    res = run_hil("pure_moment_flexext", out, mode="virtual", progress=True, deadline_ms=100.0,
+                  rt_priority=args.rt)
+    try:
+        floor_res = json.loads(floor.communicate(timeout=120)[0])
+    except (subprocess.TimeoutExpired, ValueError):
+        floor.kill()
+        floor_res = None
     m = machine()
     bench = {"machine": m, "protocol": "pure_moment_flexext", "mode": "virtual", "run": res,
              "latency_us_p50": res.get("latency_us_p50"), "latency_us_p99": res.get("latency_us_p99"),
              "deadline_miss_fraction": res.get("deadline_miss_fraction"),
              "rate_hz": (1e3 / res["loop_dt_ms_p50"]) if res.get("loop_dt_ms_p50") else None,
+             "target_age_ms_p50": res.get("target_age_ms_p50"), "target_age_ms_p99": res.get("target_age_ms_p99"),
+             "sample_to_valve_us_p50": res.get("sample_to_valve_us_p50"),
+             "sample_to_valve_us_p99": res.get("sample_to_valve_us_p99"),
+             "bare_1kHz_loop_beside_the_run": floor_res,
              "targets": {"latency_us_p50": 300, "latency_us_p99": 1000, "deadline_miss_fraction": 0.001}}
     print(f"machine: {m['processor']}, {m['cpus']} cpus; {out}")
     print(f"pose-to-valve latency: p50 {bench['latency_us_p50']:.0f} us (target <= 300), "
           f"p99 {bench['latency_us_p99']:.0f} us (target <= 1000)")
     print(f"control periods > 2 ms: {100 * bench['deadline_miss_fraction']:.2f} % (target <= 0.1 %); "
           f"rate {bench['rate_hz']:.0f} Hz (median period); safe state: {res.get('safe_state')}")
+    if res.get("sample_to_valve_us_p50") is not None:
+        print(f"sensor sample published to valve command published: p50 {res['sample_to_valve_us_p50']:.0f} us, "
+              f"p99 {res['sample_to_valve_us_p99']:.0f} us")
+    if res.get("target_age_ms_p50") is not None:
+        print(f"age of the pose behind the target wrench at each control step: p50 "
+              f"{res['target_age_ms_p50']:.2f} ms, p99 {res['target_age_ms_p99']:.2f} ms")
+    if floor_res:
+        print(f"a bare 1 kHz sleep loop beside the run: {100 * floor_res['miss_fraction']:.2f} % of periods "
+              f"> 2 ms, {floor_res['gaps_over_10ms']} gaps > 10 ms, longest {floor_res['gap_ms_max']:.0f} ms")
     if args.json:
         write_json(args.json, bench)
         print(f"json: {args.json}")
@@ -317,10 +340,15 @@ def cmd_residual(args) -> int:
     return 0
 
 
+RT_HELP = ("controller and rig under SCHED_FIFO (Linux, needs CAP_SYS_NICE; for a PC with 4 or more cores: "
+           "on 2 cores it starves the model, docs/hil.md)")
+
+
 def cmd_demo(args) -> int:
     """The main job: a full HIL run over Zenoh on the simulated rig (docs/hil.md)."""
     args.protocol = "demo_wrench"
     args.mode, args.rig, args.replay, args.facets, args.implant = None, "sim", None, "cylinder", None
+    args.rt = False
     cmd_run(args)      # the summary says whether the run ended in the safe state
     return 0
 
@@ -335,7 +363,7 @@ def cmd_run(args) -> int:
     print(f"HIL run over Zenoh: protocol {proto.name} ({proto.duration:.0f} s), mode {mode}, "
           f"rig {'replay ' + args.replay if args.replay else 'simulated'}, output {out}/")
     res = run_hil(args.protocol, out, mode=mode, replay=args.replay, facets=args.facets,
-                  deadline_ms=args.deadline_ms, implant=args.implant)
+                  deadline_ms=args.deadline_ms, implant=args.implant, rt_priority=args.rt)
     print(format_run(res))
     return 0 if not res.get("safe_state") else 1
 
@@ -635,6 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--effects", default="all", help="control: truth-plant effects, e.g. all, none, all,-drift")
     b.add_argument("--seed", type=int, default=0, help="control: seed of the plant's spread and noise")
     b.add_argument("--plot", help="control: folder for target-vs-measured plots")
+    b.add_argument("--rt", action="store_true", help="loop: " + RT_HELP)
     b.set_defaults(func=cmd_bench)
 
     dm = sub.add_parser("demo", help="the main job: a HIL run over Zenoh on the simulated rig (about a minute)")
@@ -653,6 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="implant mode, simulated rig: the model implant mounted (default: the protocol's specimen)")
     rn.add_argument("--out", help="run folder (default runs/<protocol>)")
     rn.add_argument("--deadline-ms", type=float, default=15.0, help="1 kHz stream deadline [ms] (safe hold within 20 ms)")
+    rn.add_argument("--rt", action="store_true", help=RT_HELP)
     rn.set_defaults(func=cmd_run)
 
     pl = sub.add_parser("platform", help="Stewart platform kinetostatics")

@@ -26,6 +26,11 @@ from spinehil.errors import InputError
 from spinehil.messages import STATES, Codec, keys
 
 
+# SCHED_FIFO priorities of a run with rt_priority: the force loop first, then the rig's
+# sampling; the model, supervisor, recorder and display share what is left
+RT_PRIORITY = {"controller": 80, "rig": 70}
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -41,9 +46,11 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen:
 def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: str = "sim",
             replay: str | None = None, facets: str = "cylinder", progress: bool = True,
             effects: str = "all", timeout_s: float = 600.0, deadline_ms: float = 15.0,
-            implant: str | None = None) -> dict:
+            implant: str | None = None, rt_priority: bool = False) -> dict:
     """One run; returns the summary (also written to OUT/summary.json). ``implant``
-    (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen)."""
+    (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen).
+    ``rt_priority``: run rig and controller under SCHED_FIFO (:data:`RT_PRIORITY`) where the
+    system allows it (Linux, CAP_SYS_NICE); the others keep the normal scheduler."""
     from spinehil.lockstep import implant_name
     from spinehil.protocol import load_protocol
     proto = load_protocol(protocol_name)
@@ -60,6 +67,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--rig", rig, "--key-file", str(key_file), "--connect", ep]
     names = ["rig", "controller", "recorder"] + (["model"] if mode in ("virtual", "implant") else [])
+    rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
     alive_names = {"rig": "rig", "controller": "controller", "recorder": "recorder",
                    "model": f"model-{facets}"}
     procs: dict[str, subprocess.Popen] = {}
@@ -67,7 +75,10 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     procs["supervisor"] = _spawn(["-m", "spinehil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
                                   "--listen", ep, "--protocol", protocol_name, "--mode", mode,
                                   "--expect", ",".join(alive_names[n] for n in names if n != "recorder"),
-                                  "--start-delay", "1.0", "--deadline-ms", str(deadline_ms)], out / "supervisor.log")
+                                  "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
+                                  *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
+                                    if rt_priority and "supervisor" in RT_PRIORITY else [])],
+                                 out / "supervisor.log")
     time.sleep(0.3)
     for n in names:
         if n == "recorder":
@@ -75,14 +86,14 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                     "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001"]
         elif n == "rig":
             args = ["-m", "spinehil.realtime", "rig", *common, "--mode", mode, "--effects", effects,
-                    "--implant", implant]
+                    "--implant", implant, *rt[n]]
             if replay:
                 args += ["--replay", replay]
         elif n == "model":
             args = ["-m", "spinehil.realtime", "model", *common, "--mode", mode, "--facets", facets,
-                    "--implant", implant]
+                    "--implant", implant, *rt[n]]
         else:
-            args = ["-m", "spinehil.realtime", n, *common, "--deadline-ms", str(deadline_ms)]
+            args = ["-m", "spinehil.realtime", n, *common, "--deadline-ms", str(deadline_ms), *rt[n]]
         procs[n] = _spawn(args, out / f"{n}.log")
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out)}
     if mode == "implant":
@@ -118,12 +129,12 @@ def _watch(procs, rig, key, ep, proto, progress: bool, timeout_s: float, procs_l
                 raise InputError(f"process {dead[0]} exited before the run started "
                                  f"(see {procs_logs[dead[0]]})")
             for sub, kind in ((st_sub, "state"), (status_sub, "status")):
-                while True:
-                    r = sub.try_recv()
-                    if r is None:
-                        break
+                last = None
+                while (r := sub.try_recv()) is not None:
+                    last = r                   # the display needs only the newest one
+                if last is not None:
                     try:
-                        m = codec.decode(bytes(r.payload))
+                        m = codec.decode(bytes(last.payload))
                     except InputError:
                         continue
                     if kind == "state":
@@ -204,6 +215,7 @@ def _summarise(out: Path, key: bytes, proto) -> dict:
         me = np.array([m["measured"] for m in status])
         dt = np.array([m["loop_dt"][0] for m in status])
         lat = np.array([m["latency"][0] for m in status])
+        age = np.array([m["target_age"][0] for m in status])
         fault = np.array([m["fault"][0] for m in status])
         err = me - tg
         res.update({
@@ -217,6 +229,10 @@ def _summarise(out: Path, key: bytes, proto) -> dict:
             "latency_us_p50": float(np.median(lat) * 1e6), "latency_us_p99": float(np.percentile(lat, 99) * 1e6),
             "safe_state": bool(fault.any()),
         })
+        if proto.mode in ("virtual", "implant") or any(k.endswith("/wrench/target") for k in rec.messages):
+            res["target_age_ms_p50"] = float(np.median(age) * 1e3)
+            res["target_age_ms_p99"] = float(np.percentile(age, 99) * 1e3)
+        res.update(_sample_to_valve(rec, t[0]))
         _plot(out / "run.png", t, tg, me, proto.name)
         res["plot"] = str(out / "run.png")
     try:
@@ -226,6 +242,21 @@ def _summarise(out: Path, key: bytes, proto) -> dict:
     except Exception as exc:                 # the summary still stands without the export
         res["csv_error"] = str(exc)
     return res
+
+
+def _sample_to_valve(rec, t_from: float) -> dict:
+    """From the rig's publishing a sensor sample to the controller's publishing the valve
+    command that answers it (both senders' wall clocks, one host): the controller's
+    whole path, its input hop included; the hop back to the rig is not in it."""
+    topic = {k.rsplit("/", 1)[-1]: k for k in rec.messages}
+    if "sensors" not in topic or "valves" not in topic:
+        return {}
+    sent = {m.t_sample: m.t_send_ns for m in rec.messages[topic["sensors"]] if m.t_sample >= t_from}
+    d = np.array([m.t_send_ns - sent[m.t_sample] for m in rec.messages[topic["valves"]]
+                  if m.t_sample in sent], dtype=float) * 1e-3
+    if d.size == 0:
+        return {}
+    return {"sample_to_valve_us_p50": float(np.median(d)), "sample_to_valve_us_p99": float(np.percentile(d, 99))}
 
 
 def _plot(path: Path, t, tg, me, name: str) -> None:

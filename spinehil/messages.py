@@ -31,7 +31,7 @@ import numpy as np
 from spinehil.errors import InputError
 
 MAGIC = b"SH"
-VERSION = 1
+VERSION = 2               # 2: status gains target_age (docs/interfaces.md)
 HEADER = struct.Struct("<2sBBIdQII")
 TAG_LEN = 16
 FLAG_SAFE = 1
@@ -46,7 +46,8 @@ LAYOUTS: dict[int, tuple[str, list[tuple[str, int, str]]]] = {
     5: ("state", [("state", 1, "1"), ("mode", 1, "1"), ("t_protocol", 1, "s"),
                   ("load", 6, "N,N,N,Nm,Nm,Nm")]),
     6: ("status", [("target", 6, "N,N,N,Nm,Nm,Nm"), ("measured", 6, "N,N,N,Nm,Nm,Nm"),
-                   ("Q_target", 6, "N"), ("loop_dt", 1, "s"), ("latency", 1, "s"), ("fault", 1, "1")]),
+                   ("Q_target", 6, "N"), ("loop_dt", 1, "s"), ("latency", 1, "s"), ("target_age", 1, "s"),
+                   ("fault", 1, "1")]),
     7: ("event", [("code", 1, "1"), ("t_event", 1, "s")]),
 }
 TYPE_OF = {name: tid for tid, (name, _) in LAYOUTS.items()}

@@ -472,6 +472,7 @@ class ControllerNode:
         self.t_pose_ns = 0
         self.last_control = None
         self.latency = 0.0
+        self.t_target_sample = None    # sample time of the pose the target answers
         self.sensor_seq = -1
         self.wrench_seq = -1
         self.fresh = False
@@ -506,13 +507,25 @@ class ControllerNode:
                                 flags=FLAG_SAFE if self.guard.reason else 0, t_send_ns=self.t_pose_ns)
         self.seq["pose"] += 1
         self.fresh = True
-        if self.mode == "wrench" or self.guard.reason is not None:
-            # no model (or holding after a fault): control on every new sample
-            return [("pose", out)] + self.control(now)
-        return [("pose", out)]
+        if self.mode in ("virtual", "implant") and self.t_target_sample is None and self.guard.reason is None:
+            # no answer from the model yet: nothing to render (with an empty slot the
+            # platform would float off); the rig holds its pressures meanwhile
+            return [("pose", out)]
+        # control on every new sample, with the newest target: in virtual and implant
+        # modes the model's answer to the previous pose (pipelined, see on_wrench)
+        return [("pose", out)] + self.control(now)
 
     def on_wrench(self, payload: bytes, now: float) -> list:
-        """A target wrench; then control at once (pose-to-valve latency)."""
+        """A target wrench from the model: the target of the next control step.
+
+        DECISION: pipelined. The controller does not wait for the model's answer to
+        the pose it has just published; it controls each sensor sample at once with
+        the newest target (the answer to the previous pose, ``target_age`` ~1 ms in
+        the status). Over Zenoh a round trip to the model costs ~0.3 ms of transport
+        plus the model's ~0.2 ms: waiting put 0.9 ms (p50) between pose and valve
+        command and stalled the force loops whenever the model was late; one sample
+        of delay on the virtual tissues is small beside the 3 ms hose delay and the
+        95 Hz valves. A model that stops answering is caught by the wrench deadline."""
         try:
             msg = self.codec.decode(payload)
         except InputError as exc:
@@ -536,8 +549,7 @@ class ControllerNode:
         if now < self.blend_until:
             new = self.target + np.clip(new - self.target, -HANDOVER_STEP, HANDOVER_STEP)
         self.target = new
-        if self.mode in ("virtual", "implant"):
-            return self.control(now)
+        self.t_target_sample = msg.t_sample
         return []
 
     def on_state(self, payload: bytes, now: float) -> list:
@@ -605,8 +617,10 @@ class ControllerNode:
             self._check(now)
         if self.mode in ("virtual", "implant"):
             w = self.target            # the virtual tissues act whenever the model runs
+            age = 0.0 if self.t_target_sample is None else self.t_sample - self.t_target_sample
         else:
             w = self.protocol_load if self.state in ("running", "hold") else np.zeros(6)
+            age = 0.0
         if self.guard.reason is None:
             self.target_good = w.copy()
         w_weight = self.weight_wrench()
@@ -629,7 +643,7 @@ class ControllerNode:
         out.append(("status", self.codec.encode(
             "status", self.seq["status"], self.t_sample,
             {"target": w, "measured": measured, "Q_target": Q_T, "loop_dt": [dt], "latency": [self.latency],
-             "fault": [1.0 if self.guard.reason else 0.0]}, flags=flags)))
+             "target_age": [age], "fault": [1.0 if self.guard.reason else 0.0]}, flags=flags)))
         self.seq["status"] += 1
         return out
 

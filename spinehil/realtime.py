@@ -33,6 +33,8 @@ from spinehil.messages import Codec, keys
 
 DEFAULT_PORT = 7447
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
+RT_ALL_THREADS = bool(os.environ.get("SPINEHIL_RT_ALL"))
+RING = 64           # samples a non-waking stream keeps (the newest is used)
 
 
 def session(listen: list[str] | None = None, connect: list[str] | None = None):
@@ -55,12 +57,23 @@ def read_key(path: str | None) -> bytes:
 
 
 class Loop:
-    """Subscriptions, publishers and the timed loop of one node process."""
+    """Subscriptions, publishers and the timed loop of one node process.
 
-    def __init__(self, sess, rig: str, name: str, inputs: dict, outputs: list[str]):
+    ``inputs`` maps a stream to its handler; the streams in ``wake`` wake the loop
+    as soon as a sample arrives (zenoh's callback queues it and sets an event: the
+    controller's sensors, the model's poses). The others wait in a zenoh ring
+    buffer (no Python in the network thread, no wake-up) and are drained at the
+    next wake or tick: the valves at the rig's next sample, the target at the
+    controller's next control step, the status at the supervisor's 100 Hz tick.
+    On this 2-core machine each wake-up costs a few per cent of a core at 1 kHz.
+    """
+
+    def __init__(self, sess, rig: str, name: str, inputs: dict, outputs: list[str],
+                 wake: tuple[str, ...] = ()):
+        import zenoh
         self.s, self.k = sess, keys(rig)
         self.event = threading.Event()
-        self.inbox = {st: collections.deque() for st in inputs}
+        self.inbox = {st: collections.deque() for st in inputs if st in wake}
 
         def listener(st):
             box = self.inbox[st]
@@ -69,7 +82,9 @@ class Loop:
                 box.append(bytes(sample.payload))
                 self.event.set()
             return on_sample
-        self.subs = {st: sess.declare_subscriber(self.k[st], listener(st)) for st in inputs}
+        self.subs = {st: sess.declare_subscriber(self.k[st], listener(st)) for st in inputs if st in wake}
+        self.rings = {st: sess.declare_subscriber(self.k[st], zenoh.handlers.RingChannel(RING))
+                      for st in inputs if st not in wake}
         self.handlers = inputs
         import zenoh
         # block rather than drop under congestion (a dropped sample is a recording
@@ -99,6 +114,14 @@ class Loop:
         stream: a node that fell behind catches up instead of working off a backlog
         (the skipped ones are counted)."""
         self.event.clear()
+        for st, ring in self.rings.items():
+            last = None
+            while (sample := ring.try_recv()) is not None:
+                if last is not None:
+                    self.superseded += 1
+                last = sample
+            if last is not None:
+                self.publish(self.handlers[st](bytes(last.payload), self.now()))
         for st, box in self.inbox.items():
             last = None
             while box:
@@ -166,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="supervisor: seconds after every expected process is alive before the start")
     ap.add_argument("--expect", default="", help="supervisor: comma list of processes to wait for")
     ap.add_argument("--takeover", action="store_true", help="model: take over a running model stream")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority 1-99 for this process and its zenoh threads (Linux, needs "
+                         "CAP_SYS_NICE); 0: the normal scheduler")
     ap.add_argument("--deadline-ms", type=float, default=15.0,
                     help="controller: deadline of the 1 kHz sensor and wrench streams [ms]")
     a = ap.parse_args(argv)
@@ -190,6 +216,31 @@ def _warm_up_controller(g, codec: Codec, models) -> None:
         for st, payload in rig.tick(k * 1e-3):
             ctrl.on_sensors(payload, k * 1e-3)
         ctrl.control(k * 1e-3)
+
+
+def realtime_priority(priority: int) -> int | None:
+    """Put every thread of this process (the loop and zenoh's) under SCHED_FIFO at
+    ``priority``; None where the system refuses (no CAP_SYS_NICE, not Linux). Called
+    once the start-up work (imports, compilation, warm-up) is done: a compiling
+    FIFO process starved the others for half a second. The kernel's real-time
+    throttling (95 % by default) keeps a runaway loop from locking the machine; every
+    loop here sleeps between its periods."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")] if RT_ALL_THREADS else [0]
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return priority
+    except (AttributeError, OSError, PermissionError, ValueError):
+        return None
+
+
+def _go_realtime(a) -> int | None:
+    if not a.rt_priority:
+        return None
+    rt = realtime_priority(a.rt_priority)
+    if rt is None:
+        print(f"no real-time priority ({a.rt_priority}) for {a.node}: the normal scheduler", flush=True)
+    return rt
 
 
 def _pin(node: str) -> None:
@@ -222,7 +273,7 @@ def _run(a, sess, codec: Codec) -> int:
             kw = dict(effects=eff, seed=a.seed, carry_weight=(a.mode or "wrench") != "wrench")
             PlatformRig(g, spec, **kw).step(np.full(6, 5.0))   # compile before declaring liveliness
             node = nodes.RigNode(PlatformRig(g, spec, **kw), codec)
-        loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])
+        loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])     # valves: at the next sample
     elif a.node == "controller":
         from spinehil.cli import load_models
         models = load_models(None)
@@ -230,7 +281,8 @@ def _run(a, sess, codec: Codec) -> int:
         node = nodes.ControllerNode(g, models, codec, "improved",
                                     deadlines={"sensors": a.deadline_ms / 1e3, "wrench": a.deadline_ms / 1e3})
         loop = Loop(sess, a.rig, "controller", {"sensors": node.on_sensors, "wrench": node.on_wrench,
-                                                "state": node.on_state}, ["pose", "valves", "status"])
+                                                "state": node.on_state}, ["pose", "valves", "status"],
+                    wake=("sensors",))
     elif a.node == "model":
         from vertebra_model.model import Segment
         mode = a.mode or "virtual"
@@ -240,7 +292,7 @@ def _run(a, sess, codec: Codec) -> int:
         node = nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=axes, share_centre=centre)
         node.takeover = a.takeover
         loop = Loop(sess, a.rig, f"model-{a.facets}", {"pose": node.on_pose, "state": node.on_state},
-                    ["wrench"])
+                    ["wrench"], wake=("pose",))
     else:
         from spinehil.protocol import load_protocol
         proto = load_protocol(a.protocol or "demo")
@@ -279,18 +331,20 @@ def _run(a, sess, codec: Codec) -> int:
                 if a.duration is None and t > started["t_end"] + 0.5:
                     loop.stop = True
         _stop_on_signals(loop)
+        rt = _go_realtime(a)
         loop.run(node.tick, node.period, a.duration, on_tick=watch)
         print(json.dumps({"state": node.state, "reason": node.reason, "t_protocol": node.t_protocol,
                           "ticks": loop.ticks, "overruns": loop.overruns,
-                          "max_tick_gap_ms": round(loop.max_gap * 1e3, 2)}), flush=True)
+                          "max_tick_gap_ms": round(loop.max_gap * 1e3, 2), "rt_priority": rt}), flush=True)
         return 0
     _stop_on_signals(loop)
+    rt = _go_realtime(a)
     tick = getattr(node, "tick", None) or (lambda t: [])
     loop.run(tick, getattr(node, "period", 1e-3), a.duration)
     report = {"node": a.node, "ticks": loop.ticks, "overruns": loop.overruns, "superseded": loop.superseded,
               "max_tick_gap_ms": round(loop.max_gap * 1e3, 2),
               "accepted": node.counters.accepted, "rejected": node.counters.rejected,
-              "reasons": node.counters.reasons}
+              "reasons": node.counters.reasons, "rt_priority": rt}
     if a.node == "controller":
         report["safe_reason"] = node.guard.reason
     print(json.dumps(report), flush=True)

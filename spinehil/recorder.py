@@ -817,7 +817,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
             while not (stop and stop()):
                 drain(0.25 * flush_interval)
                 rec.flush_if_due()
-                time.sleep(0.001)
+                time.sleep(0.005)      # ~25 samples a drain; the flush stays within flush_interval
         finally:
             drain(float("inf"))
             rec.close()

@@ -196,12 +196,12 @@ def test_documented_layout_drives_a_minimal_rig():
 
     def sensors_payload(seq, t, Q, p, s):
         body = struct.pack("<36d", *Q, *p, *s, *([0.0] * 18))
-        head = struct.pack("<2sBBIdQII", b"SH", 1, 1, seq, t, time.time_ns(), len(body), 0)
+        head = struct.pack("<2sBBIdQII", b"SH", 2, 1, seq, t, time.time_ns(), len(body), 0)
         return head + body + tag(head + body)
 
     def valves_of(payload):
         magic, ver, tid, seq, t, tns, blen, flags = struct.unpack_from("<2sBBIdQII", payload)
-        assert magic == b"SH" and ver == 1 and tid == 2 and blen == 48
+        assert magic == b"SH" and ver == 2 and tid == 2 and blen == 48
         assert hmac.compare_digest(tag(payload[:32 + blen]), payload[32 + blen:])
         return np.array(struct.unpack_from("<6d", payload, 32))
 
@@ -427,3 +427,6 @@ def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):
     assert calls[-1][0] == "demo_wrench" and calls[-1][2]["implant"] is None
     assert cli.main(["run", "implant_siskey", "--implant", "ball_socket", "--out", str(tmp_path / "r")]) == 0
     assert calls[-1][2]["implant"] == "ball_socket" and calls[-1][2]["mode"] == "implant"
+    assert calls[-1][2]["rt_priority"] is False
+    assert cli.main(["run", "demo", "--rt", "--out", str(tmp_path / "rt")]) == 0
+    assert calls[-1][2]["rt_priority"] is True

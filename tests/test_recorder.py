@@ -45,7 +45,7 @@ def run_streams(c: Codec, n: int) -> list[tuple[str, bytes, int]]:
                                                         "twist": np.zeros(6)}), 10 * i + 1))
         out.append((K["status"], c.encode("status", i, t, {
             "target": np.arange(6.0) + i, "measured": np.arange(6.0) - i, "Q_target": np.full(6, 100.0 + i),
-            "loop_dt": [1e-3], "latency": [2e-4], "fault": [0.0]}), 10 * i + 2))
+            "loop_dt": [1e-3], "latency": [2e-4], "target_age": [1e-3], "fault": [0.0]}), 10 * i + 2))
         out.append((K["valves"], c.encode("valves", i, t, {"u": np.full(6, 0.5 * i)}), 10 * i + 3))
     return out
 
