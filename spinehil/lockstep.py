@@ -74,6 +74,12 @@ class Lockstep:
         model.seq = self.model.seq if self.model is not None else 0
         self.model = model
 
+    def swap_rig(self, rig) -> None:
+        """Replace the rig node between two ticks (e.g. the simulator by a replay that
+        takes over its stream: :class:`~spinehil.nodes.ReplayRigNode` with ``takeover``)."""
+        self.bus.routes["valves"] = [rig.on_valves]
+        self.rig = rig
+
     def tick(self) -> None:
         self.bus.now = self.now
         every = max(1, int(round(self.sup.period / self.dt)))

@@ -195,7 +195,9 @@ class RigNode:
 class ReplayRigNode:
     """A rig that replays recorded sensor samples (a recording's CSV export or any
     channel CSV with t, Q1..6, p1..6, s1..6) at their recorded times; it ignores
-    valve commands (the loop is open: a check of controller and model on real data)."""
+    valve commands (the loop is open: a check of controller and model on real data).
+
+    To take over a running rig's stream (a swap during a run) see :meth:`take_over`."""
 
     period = 1e-3
 
@@ -206,24 +208,45 @@ class ReplayRigNode:
         missing = [n for n in ["t"] + need if n not in c]
         if missing:
             raise InputError(f"{path}: replay needs channels {', '.join(missing)}")
-        self.t = c["t"] - c["t"][0]
+        self.t0 = float(c["t"][0])         # the recording's first sample time [s]
+        self.t = c["t"] - self.t0
         self.Q = np.stack([c[f"Q{i}"] for i in range(1, 7)], 1)
         self.p = np.stack([c[f"p{i}"] for i in range(1, 7)], 1)
         self.s = np.stack([c[f"s{i}"] for i in range(1, 7)], 1)
         self.codec, self.seq, self.k = codec, 0, 0
         self.counters = Counters()
-        self.time = 0.0
+        self.start_s = self.time = 0.0
+        self.clock_s = None
+        self.flags = 0
+        self.path = path
+
+    def take_over(self, clock_s: float, seq: int, start_s: float | None = None) -> None:
+        """Go on from a running rig: its sample clock ``clock_s`` [s] (the replay's t_sample
+        continues from it: no clock jump) and its last sequence number ``seq``, with the
+        takeover flag, so that the controller follows this stream from now on and blends
+        its target to it (docs/interfaces.md, Handover). ``start_s`` [s]: the point of the
+        recording to go on from (its first sample is 0); default: the recording's sample
+        at the live clock (a recording of this run, or of a run on the same clock)."""
+        start_s = clock_s - self.t0 if start_s is None else start_s
+        if not 0.0 <= start_s < self.t[-1]:
+            raise InputError(f"{self.path}: replay start {start_s:.3f} s outside the recording "
+                             f"(0..{self.t[-1]:.3f} s)")
+        self.start_s = self.time = float(start_s)
+        self.k = int(np.searchsorted(self.t, self.time + 1e-9, side="right")) - 1
+        self.clock_s, self.seq, self.flags = float(clock_s), int(seq) + 1, FLAG_TAKEOVER
 
     def on_valves(self, payload: bytes, now: float) -> list:
         return []
 
     def tick(self, now: float) -> list:
         self.time += self.period
-        while self.k + 1 < len(self.t) and self.t[self.k + 1] <= self.time:
+        while self.k + 1 < len(self.t) and self.t[self.k + 1] <= self.time + 1e-9:
             self.k += 1
         k = self.k
-        out = self.codec.encode("sensors", self.seq, self.time,
-                                {"Q": self.Q[k], "p": self.p[k], "s": self.s[k], "saturated": np.zeros(18)})
+        t_sample = self.time if self.clock_s is None else self.clock_s + (self.time - self.start_s)
+        out = self.codec.encode("sensors", self.seq, t_sample,
+                                {"Q": self.Q[k], "p": self.p[k], "s": self.s[k], "saturated": np.zeros(18)},
+                                flags=self.flags)
         self.seq += 1
         return [("sensors", out)]
 
@@ -264,7 +287,9 @@ class ModelNode:
         self.D_c = 2 * COUPLING_DAMPING_RATIO * np.sqrt(k_c * np.array([5.0] * 3 + [0.03] * 3))
         self.x_v = None
         self.twist_f = np.zeros(6)     # the twist, low-passed at DAMPER_CUTOFF_HZ (the damper's input)
-        self.dt_nominal = 1e-3
+        self.dt_nominal = 1e-3         # [s] the pose period
+        self.t_prev = None             # sample time of the last pose answered [s]
+        self.t_share = None            # ... and of the last update of the implant share
         self.K_t = np.zeros((6, 6))
         self.k_col = 0
         self.n_cycle = 0
@@ -303,8 +328,13 @@ class ModelNode:
         d[j] = h
         self.K_t[:, j] = -(self.wrench_on_platform(self.x_v + d) - self.wrench_on_platform(self.x_v - d)) / (2 * h)
 
-    def target(self, pose: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    def target(self, pose: np.ndarray, twist: np.ndarray, t_sample: float | None = None) -> np.ndarray:
         """The legs' target wrench at the TCP, K0 axes [N, Nm] through the virtual coupling.
+
+        ``t_sample`` [s]: the pose's sample time. The virtual C6, the damper's filter
+        and the share low-pass advance by the time since the last pose answered
+        (``dt_nominal`` at least, 20 ms at most), so that a model that skips poses
+        (behind, over Zenoh) keeps its dynamics in time rather than in steps.
 
         The segment is far stiffer (up to ~800 N/mm) than a pneumatic force loop
         can render against a 5 kg platform, so the tissues act through a virtual
@@ -332,7 +362,12 @@ class ModelNode:
         # proximal (implicit-Euler) term: the virtual C6 moves against a viscosity
         # K_c * VIRTUAL_TAU, so x_v cannot jump from cycle to cycle when a stiff
         # contact (the facets) engages; at rest it vanishes
-        P = self.K_c * VIRTUAL_TAU / self.dt_nominal
+        dt = self.dt_nominal
+        if t_sample is not None and self.t_prev is not None:
+            dt = min(max(t_sample - self.t_prev, self.dt_nominal), 0.02)
+        if t_sample is not None:
+            self.t_prev = t_sample
+        P = self.K_c * VIRTUAL_TAU / dt
         x_prev = self.x_v.copy()
         A = 0.5 * (self.K_t + self.K_t.T) + np.diag(self.K_c + P)
         lim = np.array([5e-4] * 3 + [1e-2] * 3)          # at most 0.5 mm / 0.6 deg per step
@@ -392,14 +427,18 @@ class ModelNode:
             # all six axes left the rendered facets alone against the platform's
             # rotation: it diverged in 2.5 s; masking the moments altogether left the
             # forces' moment, 150 N x a few mm, on the coupling: 1-2 deg off).
-            a = min(1.0, TANGENT_EVERY * self.dt_nominal / self.share_tau)
+            span = TANGENT_EVERY * self.dt_nominal
+            if t_sample is not None and self.t_share is not None:
+                span = min(max(t_sample - self.t_share, span), 0.1)
+            self.t_share = t_sample
+            a = min(1.0, span / self.share_tau)
             S = -self.wrench_on_platform(x)
             if self.share_centre is not None:          # forces through the implant's centre
                 S[3:] = cross3(R @ self.share_centre, S[:3])
             self.share += a * (S - self.share)
         self.W_v = W
         self._W_at = (self.x_v, self.load.copy())
-        a = self.dt_nominal / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + self.dt_nominal)
+        a = dt / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + dt)
         self.twist_f = self.twist_f + a * (np.asarray(twist, float) - self.twist_f)
         return self.W_v - self.D_c * self.twist_f
 
@@ -408,7 +447,7 @@ class ModelNode:
         if msg is None:
             return []
         try:
-            w = self.target(msg["pose"], msg["twist"])
+            w = self.target(msg["pose"], msg["twist"], msg.t_sample)
         except Exception as exc:          # a pose the model cannot evaluate: say so, send nothing
             self.counters.reject(f"model failed: {exc}")
             return []
@@ -478,6 +517,7 @@ class ControllerNode:
         self.fresh = False
         self.u_last = np.full(len(models), 5.0)
         self.took_over = False
+        self.rig_took_over = False
         self.blend_until = -1.0
         self.announced = False
 
@@ -486,9 +526,15 @@ class ControllerNode:
         msg = _decode(self.codec, payload, "sensors", self.counters)
         if msg is None:
             return []
+        if self.rig_took_over and not msg.flags & FLAG_TAKEOVER:
+            self.counters.reject("sensors from the rig process that was replaced")
+            return []
         if msg.seq <= self.sensor_seq and not msg.flags & FLAG_TAKEOVER:
             self.counters.reject("old sensor sequence")
             return []
+        if msg.flags & FLAG_TAKEOVER and not self.rig_took_over:
+            self.rig_took_over = True
+            self.blend_until = now + HANDOVER_S       # a new rig process: blend the target to it
         if self.t_sample and (msg.t_sample < self.t_sample or msg.t_sample - self.t_sample > CLOCK_JUMP_S):
             self._trip(now, f"sensor clock jumped from {self.t_sample:.3f} s to {msg.t_sample:.3f} s")
         self.sensor_seq = msg.seq
@@ -537,6 +583,9 @@ class ControllerNode:
             self.counters.reject(f"wrong type {msg.kind} on the wrench stream")
             return []
         self.counters.accepted += 1
+        if self.took_over and not msg.flags & FLAG_TAKEOVER:
+            self.counters.reject("wrench from the model process that was replaced")
+            return []
         if msg.seq <= self.wrench_seq and not msg.flags & FLAG_TAKEOVER:
             self.counters.reject("old wrench sequence")
             return []
@@ -580,6 +629,14 @@ class ControllerNode:
             elif d.missed(now):
                 self._trip(now, f"{name} stream missed its {d.limit * 1e3:.0f} ms deadline "
                                 f"(last {1e3 * (now - d.last):.1f} ms ago)")
+        age_limit = self.deadlines["wrench"].limit
+        if (self.mode in ("virtual", "implant") and live and self.t_target_sample is not None
+                and self.t_sample - self.t_target_sample > age_limit):
+            # the model answers, but about poses long gone (starved, or a queue
+            # somewhere): the rendered tissues lag the platform by that much, which
+            # the coupling does not survive (a run with a 33 ms lag ran away)
+            self._trip(now, f"target wrench answers a pose {1e3 * (self.t_sample - self.t_target_sample):.1f} ms "
+                            f"old, beyond the {age_limit * 1e3:.0f} ms wrench deadline")
         w = self.target
         lo, hi = self.box[:, 0], self.box[:, 1]
         names = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")

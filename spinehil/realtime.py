@@ -33,7 +33,6 @@ from spinehil.messages import Codec, keys
 
 DEFAULT_PORT = 7447
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
-RT_ALL_THREADS = bool(os.environ.get("SPINEHIL_RT_ALL"))
 RING = 64           # samples a non-waking stream keeps (the newest is used)
 
 
@@ -188,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start-delay", type=float, default=0.5,
                     help="supervisor: seconds after every expected process is alive before the start")
     ap.add_argument("--expect", default="", help="supervisor: comma list of processes to wait for")
-    ap.add_argument("--takeover", action="store_true", help="model: take over a running model stream")
+    ap.add_argument("--takeover", action="store_true",
+                    help="model: take over a running model stream; rig with --replay: take over a running "
+                         "rig's sensor stream, replaying from the recording's point at the live sample clock")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority 1-99 for this process and its zenoh threads (Linux, needs "
                          "CAP_SYS_NICE); 0: the normal scheduler")
@@ -205,6 +206,27 @@ def main(argv: list[str] | None = None) -> int:
         sess.close()
 
 
+def _live_sensor_clock(sess, rig: str, codec: Codec, timeout_s: float = 5.0) -> tuple[float, int]:
+    """Sample clock [s] and sequence number of the running rig's newest sensor sample."""
+    import zenoh
+    from spinehil.errors import InputError
+    sub = sess.declare_subscriber(keys(rig)["sensors"], zenoh.handlers.RingChannel(4))
+    t_end = time.time() + timeout_s
+    try:
+        while time.time() < t_end:
+            r = sub.try_recv()
+            if r is not None:
+                try:
+                    m = codec.decode(bytes(r.payload))
+                except InputError:
+                    continue
+                return m.t_sample, m.seq
+            time.sleep(0.001)
+    finally:
+        sub.undeclare()
+    raise InputError(f"rig --takeover: no sensor stream of rig {rig!r} to take over within {timeout_s:.0f} s")
+
+
 def _warm_up_controller(g, codec: Codec, models) -> None:
     """Run a throwaway controller on a throwaway rig for a few samples (numba caches,
     first-call costs) so that the real one meets its deadlines from the first sample."""
@@ -219,16 +241,18 @@ def _warm_up_controller(g, codec: Codec, models) -> None:
 
 
 def realtime_priority(priority: int) -> int | None:
-    """Put every thread of this process (the loop and zenoh's) under SCHED_FIFO at
-    ``priority``; None where the system refuses (no CAP_SYS_NICE, not Linux). Called
-    once the start-up work (imports, compilation, warm-up) is done: a compiling
-    FIFO process starved the others for half a second. The kernel's real-time
-    throttling (95 % by default) keeps a runaway loop from locking the machine; every
-    loop here sleeps between its periods."""
+    """Put the calling thread (the node's loop) under SCHED_FIFO at ``priority``; None
+    where the system refuses (no CAP_SYS_NICE, not Linux).
+
+    DECISION: the loop thread only, once the start-up work (imports, compilation,
+    warm-up) is done. Measured on 2 cores: a compiling FIFO process starved the others
+    for 0.5 s; with zenoh's threads under FIFO too (they spin before they park, and a
+    FIFO thread yields to nobody below it) the model process got 50 answers a second
+    and the run stopped at 5 s; with the loop threads alone the run went whole. The
+    kernel's real-time throttling (95 % by default) keeps a runaway loop from locking
+    the machine; every loop here sleeps between its periods."""
     try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")] if RT_ALL_THREADS else [0]
-        for tid in tids:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         return priority
     except (AttributeError, OSError, PermissionError, ValueError):
         return None
@@ -262,6 +286,8 @@ def _run(a, sess, codec: Codec) -> int:
     if a.node == "rig":
         if a.replay:
             node = nodes.ReplayRigNode(a.replay, codec)
+            if a.takeover:
+                node.take_over(*_live_sensor_clock(sess, a.rig, codec))
         else:
             from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
             from spinehil.lockstep import ImplantSpecimen, free_slot, implant_of

@@ -27,6 +27,7 @@ class StubModel:
         self.load = np.zeros(6)
         self.dead = False
         self.nan = False
+        self.lag = 0.0         # [s] answer as if about a pose this much older
 
     def on_state(self, payload, now):
         return []
@@ -42,7 +43,7 @@ class StubModel:
             body[0:8] = struct.pack("<d", float("nan"))
             out = head + bytes(body) + self.codec._tag(head + bytes(body))
         else:
-            out = self.codec.encode("wrench", self.seq, m.t_sample, {"wrench": w, "pose_seq": [m.seq]},
+            out = self.codec.encode("wrench", self.seq, m.t_sample - self.lag, {"wrench": w, "pose_seq": [m.seq]},
                                     flags=self.flags)
         self.seq += 1
         return [("wrench", out)]
@@ -98,6 +99,23 @@ def test_dead_model_gives_a_safe_hold_within_20_ms():
     assert ev[0][0] - t_fault <= 0.020
     assert exc < 5.0
     assert ls.sup.state == "safe"
+
+
+def test_a_model_answering_old_poses_trips_the_wrench_deadline():
+    """Pipelined control uses the newest target; one about a pose older than the wrench
+    deadline (a starved model) is a fault, though the answers keep coming."""
+    ls = _setup("virtual")
+    ls.run(2.0)
+    assert ls.ctrl.guard.reason is None
+    ls.model.lag = 0.010                          # within the 15 ms deadline: runs on
+    ls.run(0.2)
+    assert ls.ctrl.guard.reason is None
+    ls.model.lag = 0.030
+    t_fault = ls.now
+    exc = _excursion_after(ls, t_fault)
+    t, why = ls.ctrl.guard.events[0]
+    assert "old, beyond the 15 ms wrench deadline" in why and t - t_fault <= 0.002
+    assert exc < 5.0
 
 
 def test_nan_wrench_trips_at_once():
@@ -430,3 +448,88 @@ def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):
     assert calls[-1][2]["rt_priority"] is False
     assert cli.main(["run", "demo", "--rt", "--out", str(tmp_path / "rt")]) == 0
     assert calls[-1][2]["rt_priority"] is True
+
+
+def _target_steps(ls, n):
+    """Largest change of the controller's target from one sample to the next over n
+    ticks, from the target before them (forces [N], moments [Nm])."""
+    targets = [ls.ctrl.target.copy()]
+    for _ in range(n):
+        ls.tick()
+        targets.append(ls.ctrl.target.copy())
+    d = np.abs(np.diff(np.array(targets), axis=0))
+    return d[:, :3].max(), d[:, 3:].max()
+
+
+def test_swapping_the_cylinder_model_for_the_hyperellipsoid_one_is_bumpless(tmp_path):
+    """A second model process (the other facet model) takes over the wrench stream mid-run."""
+    from spinehil import lockstep
+    from spinehil.nodes import ModelNode
+    from vertebra_model.model import Segment
+    f = tmp_path / "flx.toml"
+    f.write_text(FLX)
+    ls = lockstep.build(load_protocol(str(f)), key=KEY)
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(2.5)                                     # preload on, flexion ramping
+    before = _target_steps(ls, 200)
+    new = ModelNode(Segment(facets="hyperellipsoid"), G, ls.ctrl.codec, "virtual", "hyperellipsoid")
+    new.takeover = True
+    ls.swap_model(new)
+    dF, dM = _target_steps(ls, 1200)
+    assert dF <= 2.0 and dM <= 0.05, (dF, dM, before)
+    assert ls.ctrl.took_over and ls.ctrl.guard.reason is None
+    assert ls.ctrl.counters.rejected == 0
+    # the replaced process, still publishing, no longer moves the target
+    w = ls.ctrl.target.copy()
+    old = ls.ctrl.codec.encode("wrench", 10 ** 6, ls.ctrl.t_sample, {"wrench": np.full(6, 0.5), "pose_seq": [0]})
+    ls.ctrl.on_wrench(old, ls.now)
+    assert np.array_equal(ls.ctrl.target, w) and ls.ctrl.counters.rejected == 1
+
+
+def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
+    """The rig process is replaced mid-run by a replay of a recording that takes over the
+    sensor stream (takeover flag, its sample clock and sequence going on). The recording
+    is of another run of the same protocol (another seed of the plant's spread and noise),
+    so the replayed pose does not continue the live one exactly."""
+    from spinehil import lockstep
+    from spinehil.channels import write_csv
+    from spinehil.nodes import ReplayRigNode
+    f = tmp_path / "flx.toml"
+    f.write_text(FLX)
+    proto = load_protocol(str(f))
+    rec = lockstep.build(proto, key=KEY, seed=1)
+    rec.sup.arm()
+    rec.sup.start(0.0)
+    rows = []
+    for _ in range(4000):
+        rec.tick()
+        m = rec.ctrl.meas
+        rows.append(np.r_[rec.ctrl.t_sample, m["Q"], m["p"], m["s"]])
+    rows = np.array(rows)
+    ch = {"t": rows[:, 0]}
+    for j, kind in enumerate("Qps"):
+        for i in range(6):
+            ch[f"{kind}{i + 1}"] = rows[:, 1 + 6 * j + i]
+    write_csv(ch, tmp_path / "other_run.csv")
+    ls = lockstep.build(proto, key=KEY, seed=0)
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(2.5)
+    clock = ls.rig.rig.time
+    replay = ReplayRigNode(tmp_path / "other_run.csv", ls.ctrl.codec)
+    replay.take_over(clock, ls.rig.seq - 1)         # the recording's sample at the live clock
+    pose_before = ls.ctrl.pose.copy()
+    ls.swap_rig(replay)
+    dF, dM = _target_steps(ls, 1200)
+    jump = np.abs(ls.ctrl.pose - pose_before)
+    assert dF <= 2.0 and dM <= 0.05, (dF, dM, jump)
+    assert ls.ctrl.rig_took_over and ls.ctrl.guard.reason is None
+    assert ls.ctrl.counters.rejected == 0 and ls.rig.k > 0
+    # the replaced simulator, were it still publishing, is not listened to
+    old = ls.ctrl.codec.encode("sensors", 10 ** 6, ls.ctrl.t_sample + 1e-3,
+                               {"Q": np.zeros(6), "p": np.zeros(6), "s": np.zeros(6), "saturated": np.zeros(18)})
+    pose = ls.ctrl.pose.copy()
+    ls.ctrl.on_sensors(old, ls.now)
+    assert np.array_equal(ls.ctrl.pose, pose) and ls.ctrl.counters.rejected == 1
+
