@@ -33,6 +33,7 @@ from spinehil.messages import Codec, keys
 
 DEFAULT_PORT = 7447
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
+TAKEOVER_LEAD_S = 0.005   # [s] a taking-over rig's clock ahead of the live one (clock jump limit: 0.5 s)
 RING = 64           # samples a non-waking stream keeps (the newest is used)
 
 
@@ -206,25 +207,40 @@ def main(argv: list[str] | None = None) -> int:
         sess.close()
 
 
-def _live_sensor_clock(sess, rig: str, codec: Codec, timeout_s: float = 5.0) -> tuple[float, int]:
-    """Sample clock [s] and sequence number of the running rig's newest sensor sample."""
+def _taking_over(node, sess, rig: str, codec: Codec, timeout_s: float = 5.0):
+    """The replay rig's tick for ``--takeover``: at its first sample it reads the running
+    rig's newest sensor sample (clock and seq) and goes on from there, TAKEOVER_LEAD_S
+    ahead so that no sample of the new stream is older than one of the old. Read at
+    the first tick, not at start-up: in between, the live clock moves on."""
     import zenoh
     from spinehil.errors import InputError
     sub = sess.declare_subscriber(keys(rig)["sensors"], zenoh.handlers.RingChannel(4))
+    tick = node.tick
     t_end = time.time() + timeout_s
-    try:
-        while time.time() < t_end:
-            r = sub.try_recv()
-            if r is not None:
-                try:
-                    m = codec.decode(bytes(r.payload))
-                except InputError:
-                    continue
-                return m.t_sample, m.seq
-            time.sleep(0.001)
-    finally:
+    while sub.try_recv() is None:                 # wait for the stream before declaring liveliness
+        if time.time() > t_end:
+            raise InputError(f"rig --takeover: no sensor stream of rig {rig!r} to take over "
+                             f"within {timeout_s:.0f} s")
+        time.sleep(0.001)
+
+    def first(now: float) -> list:
+        if node.clock_s is not None:
+            return tick(now)
+        newest = None
+        while True:
+            r = sub.recv() if newest is None else sub.try_recv()
+            if r is None:
+                break
+            try:
+                newest = codec.decode(bytes(r.payload))
+            except InputError:
+                continue
         sub.undeclare()
-    raise InputError(f"rig --takeover: no sensor stream of rig {rig!r} to take over within {timeout_s:.0f} s")
+        node.take_over(newest.t_sample + TAKEOVER_LEAD_S, newest.seq)
+        print(f"took over the sensor stream at sample clock {node.clock_s:.3f} s "
+              f"(recording at {node.start_s:.3f} s)", flush=True)
+        return tick(now)
+    return first
 
 
 def _warm_up_controller(g, codec: Codec, models) -> None:
@@ -286,8 +302,6 @@ def _run(a, sess, codec: Codec) -> int:
     if a.node == "rig":
         if a.replay:
             node = nodes.ReplayRigNode(a.replay, codec)
-            if a.takeover:
-                node.take_over(*_live_sensor_clock(sess, a.rig, codec))
         else:
             from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
             from spinehil.lockstep import ImplantSpecimen, free_slot, implant_of
@@ -300,6 +314,8 @@ def _run(a, sess, codec: Codec) -> int:
             PlatformRig(g, spec, **kw).step(np.full(6, 5.0))   # compile before declaring liveliness
             node = nodes.RigNode(PlatformRig(g, spec, **kw), codec)
         loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])     # valves: at the next sample
+        if a.replay and a.takeover:
+            node.tick = _taking_over(node, sess, a.rig, codec)
     elif a.node == "controller":
         from spinehil.cli import load_models
         models = load_models(None)

@@ -123,3 +123,64 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     wrench = next(v for k, v in r.messages.items() if k.endswith("/wrench/target"))
     status = next(v for k, v in r.messages.items() if k.endswith("/controller/status"))
     assert len(wrench) > 500 and status[-1]["fault"][0] == 1.0
+
+
+def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
+    """The rig process is replaced during a run: a replay process takes over the sensor
+    stream (--replay --takeover), then the simulator is killed; the run goes on."""
+    import numpy as np
+
+    from spinehil import lockstep
+    from spinehil.channels import write_csv
+    from spinehil.protocol import load_protocol
+    rec = lockstep.build(load_protocol("demo_wrench"), seed=1)      # a recording to replay, 20 s
+    rec.sup.arm()
+    rec.sup.start(0.0)
+    rows = []
+    for _ in range(20000):
+        rec.tick()
+        m = rec.ctrl.meas
+        rows.append(np.r_[rec.ctrl.t_sample, m["Q"], m["p"], m["s"]])
+    rows = np.array(rows)
+    ch = {"t": rows[:, 0], **{f"{k}{i + 1}": rows[:, 1 + 6 * j + i] for j, k in enumerate("Qps") for i in range(6)}}
+    write_csv(ch, tmp_path / "replay.csv")
+    key = tmp_path / "run.key"
+    key.write_bytes(b"0123456789abcdef")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--key-file", str(key), "--connect", ep]
+    sup = _spawn(["-m", "spinehil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+                  "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
+                 tmp_path / "supervisor.log")
+    time.sleep(0.3)
+    procs = {"supervisor": sup,
+             "rig": _spawn(["-m", "spinehil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log"),
+             "controller": _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
+                                  tmp_path / "controller.log")}
+    try:
+        t0 = time.time()
+        while "running" not in _state(tmp_path) and time.time() - t0 < 120:
+            time.sleep(0.2)
+        procs["replay"] = _spawn(["-m", "spinehil.realtime", "rig", *common, "--replay",
+                                  str(tmp_path / "replay.csv"), "--takeover"], tmp_path / "replay.log")
+        t0 = time.time()
+        while "took over" not in (tmp_path / "replay.log").read_text() and time.time() - t0 < 60:
+            time.sleep(0.1)
+        time.sleep(0.5)
+        procs["rig"].send_signal(signal.SIGKILL)
+        time.sleep(2.0)
+        assert sup.poll() is None, (tmp_path / "supervisor.log").read_text()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    ctrl = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
+    assert ctrl["safe_reason"] is None, ctrl
+    assert set(ctrl["reasons"]) <= {"sensors from the rig process that was replaced",
+                                    "state deadline missed before the start", "sensors deadline missed before the start"}
+    replay = json.loads((tmp_path / "replay.log").read_text().strip().splitlines()[-1])
+    assert replay["ticks"] > 1500          # it fed the controller for the last 2.5 s
