@@ -477,7 +477,8 @@ class ControllerNode:
     protocol's specimen limits (wrench and motion), and through its
     :class:`~platform_ctrl.control.Guard` the leg forces, pressures, strokes and
     sensor health. Deadlines: sensors and target wrench 15 ms (the wrench in virtual
-    and implant modes), supervisor state 250 ms (it comes at 100 Hz). Any violation latches the guard's
+    and implant modes, whose target must also answer a pose no older than that),
+    supervisor state 250 ms (it comes at 100 Hz). Any violation latches the guard's
     safe hold (within one sample) and is reported in the status stream.
     """
 

@@ -2,9 +2,11 @@
 
 Each process runs one node (:mod:`spinehil.nodes`) in a 1 kHz loop with
 absolute-time scheduling (sleep to the next period; no busy-wait), polls its
-subscriptions (zenoh's callback only queues the payload and wakes the loop,
-so a message is handled at once instead of at the next tick) and publishes
-what the node returns. Peer mode: by default the supervisor
+subscriptions and publishes what the node returns. The streams a node must
+answer at once wake its loop (zenoh's callback queues the payload and sets an
+event: the controller's sensors, the model's poses); the others wait in zenoh
+ring buffers until the next wake or tick (see :class:`Loop`). ``--rt-priority``
+puts the loop thread under SCHED_FIFO once the node has started. Peer mode: by default the supervisor
 listens on tcp/127.0.0.1:7447 and every other process connects to it;
 multicast scouting is off (a lab sets ``--connect``/``--listen`` endpoints or
 a router, docs/interfaces.md). Each process declares a liveliness token
@@ -192,8 +194,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="model: take over a running model stream; rig with --replay: take over a running "
                          "rig's sensor stream, replaying from the recording's point at the live sample clock")
     ap.add_argument("--rt-priority", type=int, default=0,
-                    help="SCHED_FIFO priority 1-99 for this process and its zenoh threads (Linux, needs "
-                         "CAP_SYS_NICE); 0: the normal scheduler")
+                    help="SCHED_FIFO priority 1-99 for this process's loop thread once it has started "
+                         "(Linux, needs CAP_SYS_NICE); 0: the normal scheduler")
     ap.add_argument("--deadline-ms", type=float, default=15.0,
                     help="controller: deadline of the 1 kHz sensor and wrench streams [ms]")
     a = ap.parse_args(argv)
@@ -226,11 +228,17 @@ def _taking_over(node, sess, rig: str, codec: Codec, timeout_s: float = 5.0):
     def first(now: float) -> list:
         if node.clock_s is not None:
             return tick(now)
-        newest = None
-        while True:
-            r = sub.recv() if newest is None else sub.try_recv()
+        newest, t_end = None, time.time() + timeout_s
+        while True:                               # drain to the newest; wait for one if none
+            r = sub.try_recv()
             if r is None:
-                break
+                if newest is not None:
+                    break
+                if time.time() > t_end:
+                    raise InputError(f"rig --takeover: the sensor stream of rig {rig!r} stopped "
+                                     f"before the takeover")
+                time.sleep(0.0005)
+                continue
             try:
                 newest = codec.decode(bytes(r.payload))
             except InputError:
@@ -313,9 +321,9 @@ def _run(a, sess, codec: Codec) -> int:
             kw = dict(effects=eff, seed=a.seed, carry_weight=(a.mode or "wrench") != "wrench")
             PlatformRig(g, spec, **kw).step(np.full(6, 5.0))   # compile before declaring liveliness
             node = nodes.RigNode(PlatformRig(g, spec, **kw), codec)
-        loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])     # valves: at the next sample
         if a.replay and a.takeover:
             node.tick = _taking_over(node, sess, a.rig, codec)
+        loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])     # valves: at the next sample
     elif a.node == "controller":
         from spinehil.cli import load_models
         models = load_models(None)
