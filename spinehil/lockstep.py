@@ -80,6 +80,22 @@ class Lockstep:
         self.bus.routes["valves"] = [rig.on_valves]
         self.rig = rig
 
+    def run_recording_sensors(self, seconds: float, path) -> np.ndarray:
+        """Run ``seconds`` and write the 18 sensor channels the controller received, with
+        their sample times, as a channel CSV (a source for
+        :class:`~spinehil.nodes.ReplayRigNode`). Returns the rows [t, Q1..6, p1..6, s1..6] (SI)."""
+        from spinehil.channels import write_csv
+        rows = []
+        for _ in range(int(round(seconds / self.dt))):
+            self.tick()
+            m = self.ctrl.meas
+            rows.append(np.r_[self.ctrl.t_sample, m["Q"], m["p"], m["s"]])
+        rows = np.array(rows)
+        ch = {"t": rows[:, 0]}
+        ch.update({f"{k}{i + 1}": rows[:, 1 + 6 * j + i] for j, k in enumerate("Qps") for i in range(6)})
+        write_csv(ch, path)
+        return rows
+
     def tick(self) -> None:
         self.bus.now = self.now
         every = max(1, int(round(self.sup.period / self.dt)))

@@ -493,7 +493,6 @@ def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     is of another run of the same protocol (another seed of the plant's spread and noise),
     so the replayed pose does not continue the live one exactly."""
     from spinehil import lockstep
-    from spinehil.channels import write_csv
     from spinehil.nodes import ReplayRigNode
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
@@ -501,17 +500,7 @@ def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     rec = lockstep.build(proto, key=KEY, seed=1)
     rec.sup.arm()
     rec.sup.start(0.0)
-    rows = []
-    for _ in range(4000):
-        rec.tick()
-        m = rec.ctrl.meas
-        rows.append(np.r_[rec.ctrl.t_sample, m["Q"], m["p"], m["s"]])
-    rows = np.array(rows)
-    ch = {"t": rows[:, 0]}
-    for j, kind in enumerate("Qps"):
-        for i in range(6):
-            ch[f"{kind}{i + 1}"] = rows[:, 1 + 6 * j + i]
-    write_csv(ch, tmp_path / "other_run.csv")
+    rec.run_recording_sensors(4.0, tmp_path / "other_run.csv")
     ls = lockstep.build(proto, key=KEY, seed=0)
     ls.sup.arm()
     ls.sup.start(0.0)

@@ -34,24 +34,13 @@ def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_
     rec = _spawn(["-m", "spinehil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
     procs = [sup, rig, ctrl, rec]
     try:
-        t0 = time.time()
-        while "running" not in _state(tmp_path) and time.time() - t0 < 120:
-            time.sleep(0.2)
-            if sup.poll() is not None:
-                break
+        _wait_until_running(tmp_path, sup)
         time.sleep(2.0)
         rig.send_signal(signal.SIGKILL)
         t_kill = time.time()
         sup.wait(timeout=30)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop_all(procs)
     report = json.loads((tmp_path / "supervisor.log").read_text().strip().splitlines()[-1])
     assert report["state"] == "safe"
     assert "rig" in report["reason"] or "controller" in report["reason"]
@@ -61,6 +50,23 @@ def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_
     status = next(v for k, v in r.messages.items() if k.endswith("/controller/status"))
     assert len(sensors) > 1000 and not r.skipped      # every recorded message decodes
     assert status[-1]["fault"][0] == 1.0             # the controller's last word: its safe hold
+
+
+def _wait_until_running(folder, sup, timeout_s=120.0):
+    t0 = time.time()
+    while "running" not in _state(folder) and time.time() - t0 < timeout_s and sup.poll() is None:
+        time.sleep(0.2)
+
+
+def _stop_all(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
 
 
 def _state(folder):
@@ -91,11 +97,7 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
              "recorder": _spawn(["-m", "spinehil.recorder", *common, "--out", str(tmp_path / "rec.mcap")],
                                 tmp_path / "recorder.log")}
     try:
-        t0 = time.time()
-        while "running" not in _state(tmp_path) and time.time() - t0 < 120:
-            time.sleep(0.2)
-            if sup.poll() is not None:
-                break
+        _wait_until_running(tmp_path, sup)
         time.sleep(1.5)
         assert sup.poll() is None, "the run ended before the fault"
         procs["model"].send_signal(getattr(signal, fault))
@@ -103,14 +105,7 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     finally:
         if fault == "SIGSTOP":
             procs["model"].send_signal(signal.SIGKILL)
-        for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop_all(procs.values())
     report = json.loads((tmp_path / "supervisor.log").read_text().strip().splitlines()[-1])
     assert report["state"] == "safe"
     ctrl = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
@@ -128,22 +123,12 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
 def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     """The rig process is replaced during a run: a replay process takes over the sensor
     stream (--replay --takeover), then the simulator is killed; the run goes on."""
-    import numpy as np
-
     from spinehil import lockstep
-    from spinehil.channels import write_csv
     from spinehil.protocol import load_protocol
-    rec = lockstep.build(load_protocol("demo_wrench"), seed=1)      # a recording to replay, 20 s
+    rec = lockstep.build(load_protocol("demo_wrench"), seed=1)      # a recording to replay
     rec.sup.arm()
     rec.sup.start(0.0)
-    rows = []
-    for _ in range(20000):
-        rec.tick()
-        m = rec.ctrl.meas
-        rows.append(np.r_[rec.ctrl.t_sample, m["Q"], m["p"], m["s"]])
-    rows = np.array(rows)
-    ch = {"t": rows[:, 0], **{f"{k}{i + 1}": rows[:, 1 + 6 * j + i] for j, k in enumerate("Qps") for i in range(6)}}
-    write_csv(ch, tmp_path / "replay.csv")
+    rec.run_recording_sensors(20.0, tmp_path / "replay.csv")
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -157,9 +142,7 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
              "controller": _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
                                   tmp_path / "controller.log")}
     try:
-        t0 = time.time()
-        while "running" not in _state(tmp_path) and time.time() - t0 < 120:
-            time.sleep(0.2)
+        _wait_until_running(tmp_path, sup)
         procs["replay"] = _spawn(["-m", "spinehil.realtime", "rig", *common, "--replay",
                                   str(tmp_path / "replay.csv"), "--takeover"], tmp_path / "replay.log")
         t0 = time.time()
@@ -170,14 +153,7 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
         time.sleep(2.0)
         assert sup.poll() is None, (tmp_path / "supervisor.log").read_text()
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop_all(procs.values())
     ctrl = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
     assert ctrl["safe_reason"] is None, ctrl
     assert set(ctrl["reasons"]) <= {"sensors from the rig process that was replaced",
