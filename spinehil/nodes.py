@@ -630,12 +630,16 @@ class ControllerNode:
             elif d.missed(now):
                 self._trip(now, f"{name} stream missed its {d.limit * 1e3:.0f} ms deadline "
                                 f"(last {1e3 * (now - d.last):.1f} ms ago)")
-        age_limit = self.deadlines["wrench"].limit
+        dw = self.deadlines["wrench"]
+        age_limit = dw.limit
         if (self.mode in ("virtual", "implant") and live and self.t_target_sample is not None
-                and self.t_sample - self.t_target_sample > age_limit):
+                and self.t_sample - self.t_target_sample > age_limit
+                and dw.last is not None and now - dw.last < 0.5 * age_limit):
             # the model answers, but about poses long gone (starved, or a queue
             # somewhere): the rendered tissues lag the platform by that much, which
-            # the coupling does not survive (a run with a 33 ms lag ran away)
+            # the coupling does not survive (a run with a 33 ms lag ran away). A model
+            # that has gone silent is left to the deadline above, which says so (the
+            # age of its last answer crosses the limit ~1 ms before its deadline does)
             self._trip(now, f"target wrench answers a pose {1e3 * (self.t_sample - self.t_target_sample):.1f} ms "
                             f"old, beyond the {age_limit * 1e3:.0f} ms wrench deadline")
         w = self.target

@@ -194,9 +194,10 @@ def test_ball_socket_resists_translation_stiffly_and_not_pull_off(ref):
 def test_ball_socket_rotates_freely_but_for_bounded_friction(ref):
     imp = BallSocketImplant()
     c, axis = imp.centre, imp.axis
-    # pure rotation about the centre, no contact force: nothing resists
+    # pure rotation about the centre, no contact force: nothing resists (rounding in the
+    # pose leaves ~1e-17 m of penetration: 1.7e-11 N with numpy 2.4.6)
     R, p = pose_about(ref, c, np.zeros(3), np.radians([0.0, 8.0, 0.0]))
-    assert np.abs(imp.static_wrench(R, p, np.eye(3))[0]).max() < 1e-12
+    assert np.abs(imp.static_wrench(R, p, np.eye(3))[0]).max() < 1e-9
     # under 49 N of compression the moment about the centre is the friction, |M| <= mu F R
     d = -4.9e-6 * axis
     for th in (np.radians([0, 5, 0]), np.radians([3, 0, -2]), np.array([0, 2e-4, 0])):
