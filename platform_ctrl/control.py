@@ -16,12 +16,15 @@ output" without stating its sign, and only this sign gives negative feedback.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.control_kernels import improved_step, pack
+from spinehil.errors import InputError
 
 log = logging.getLogger("spinehil.control")
 
@@ -63,8 +66,39 @@ class Limits:
 
 def envelope(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Leg force limits [N] at stroke s [m]: (pull, eq. 3.5 at full pressure; push, eq. 3.4)."""
-    r = (0.6455 + np.asarray(s, float)) * 1e3
+    return _envelope_k(np.asarray(s, float))
+
+
+@njit(cache=True)
+def _envelope_k(s):
+    r = (0.6455 + s) * 1e3
     return -0.304 * r ** 2 + 361.3 * r - 107095.7, -7.0 * r + 4768.5
+
+
+@njit(cache=True)
+def _all_within(Q, p, s, sat, F_T, last, same, track_frozen, frozen_n, p_max, stroke, load_cell, margin):
+    """True when every sensor and target is within the guard's limits: the compiled
+    fast path of :meth:`Guard.check` (which words the first violation when it is not).
+    Counts the identical consecutive samples of each channel in ``same`` (n, 3),
+    ``last`` (n, 3) holding the previous sample (NaN before the first), when
+    ``track_frozen``. Units as :meth:`Guard.check`."""
+    ok = True
+    for i in range(Q.shape[0]):
+        for j in range(3):
+            v = Q[i] if j == 0 else (p[i] if j == 1 else s[i])
+            if not math.isfinite(v) or sat[i, j]:
+                ok = False
+            if track_frozen:
+                same[i, j] = same[i, j] + 1 if v == last[i, j] else 0
+                last[i, j] = v
+                if same[i, j] >= frozen_n:
+                    ok = False
+        if not math.isfinite(F_T[i]) or p[i] > p_max or abs(s[i]) > stroke or abs(Q[i]) > load_cell:
+            ok = False
+        pull, push = _envelope_k(s[i])
+        if not (pull + margin <= F_T[i] <= push - margin) or abs(F_T[i]) > load_cell:
+            ok = False
+    return ok
 
 
 class Guard:
@@ -85,8 +119,8 @@ class Guard:
         self.events: list[tuple[float, str]] = []
         self.p_good = np.zeros(n)
         self.Q_good = np.zeros(n)
-        self._last = None
-        self._same = np.zeros((n, 3), int)
+        self._last = np.full((n, 3), np.nan)    # the previous sample (Q, p, s) of each actuator
+        self._same = np.zeros((n, 3), np.int64)
         self.u_hold = np.full(n, 5.0)
         self._u_hist: list[np.ndarray] = []
         self.u_int = np.zeros(n)
@@ -95,27 +129,29 @@ class Guard:
     def check(self, t: float, meas: dict, F_T: np.ndarray) -> str | None:
         """The first violated limit as a message, or None."""
         lim = self.lim
-        Q, p, s = (np.asarray(meas[k], float) for k in ("Q", "p", "s"))
+        Q, p, s = (np.ascontiguousarray(meas[k], float) for k in ("Q", "p", "s"))
+        sat = meas.get("saturated")
+        sat = np.zeros((len(Q), 3), bool) if sat is None else np.ascontiguousarray(sat, bool)
+        F_T = np.ascontiguousarray(F_T, float)
+        if _all_within(Q, p, s, sat, F_T, self._last, self._same, self.expect_noise, lim.frozen_samples,
+                       lim.p_max, lim.stroke, lim.load_cell, lim.envelope_margin):
+            return None
+        # something is out: name the first violation (the frozen counts are updated)
         y = np.stack([Q, p, s], axis=1)
         names = ("force", "pressure", "position")
         for i, j in zip(*np.nonzero(~np.isfinite(y))):
             self.bad_channel = (i, j)
             return f"actuator {i + 1}: {names[j]} sensor reads {y[i, j]} (not a number)"
-        sat = np.asarray(meas.get("saturated", np.zeros_like(y, bool)))
         for i, j in zip(*np.nonzero(sat)):
             self.bad_channel = (i, j)
             return f"actuator {i + 1}: {names[j]} sensor saturated at {_fmt(j, y[i, j])}"
         if self.expect_noise:
-            if self._last is not None:
-                self._same = np.where(y == self._last, self._same + 1, 0)
-                hit = np.argwhere(self._same >= lim.frozen_samples)
-                if len(hit):
-                    i, j = hit[0]
-                    self.bad_channel = (int(i), int(j))
-                    return (f"actuator {i + 1}: {names[j]} sensor frozen at {_fmt(j, y[i, j])} for "
-                            f"{self._same[i, j]} samples")
-            self._last = y.copy()
-        F_T = np.asarray(F_T, float)
+            hit = np.argwhere(self._same >= lim.frozen_samples)
+            if len(hit):
+                i, j = hit[0]
+                self.bad_channel = (int(i), int(j))
+                return (f"actuator {i + 1}: {names[j]} sensor frozen at {_fmt(j, y[i, j])} for "
+                        f"{self._same[i, j]} samples")
         for i in np.nonzero(~np.isfinite(F_T))[0]:
             return f"actuator {i + 1}: target force {F_T[i]} is not a number"
         for i in np.nonzero(p > lim.p_max)[0]:
@@ -144,19 +180,21 @@ class Guard:
         """
         if self.reason is None:
             why = self.check(t, meas, F_T)
-            if why is None and u is not None and not np.all(np.isfinite(u)):
+            if why is None and u is not None and not np.isfinite(u).all():
                 why = f"controller produced a non-finite valve command {u.tolist()}"
             if why is not None:
                 self.trip(t, why)
             else:
-                self.p_good = np.clip(np.asarray(meas["p"], float), 0.0, self.lim.p_max)
-                self.Q_good = np.asarray(meas["Q"], float).copy()
-                self._u_hist.append(np.clip(u, self.lim.u_min, self.lim.u_max))
+                self.p_good = np.minimum(np.maximum(np.asarray(meas["p"], float), 0.0), self.lim.p_max)
+                self.Q_good = np.array(meas["Q"], float)
+                u_ok = np.minimum(np.maximum(u, self.lim.u_min), self.lim.u_max)
+                self._u_hist.append(u_ok)
                 if len(self._u_hist) > HOLD_HISTORY:
                     self._u_hist.pop(0)
+                return u_ok, True
         if self.reason is not None:
             return self._hold(meas), False
-        return np.clip(u, self.lim.u_min, self.lim.u_max), True
+        return np.minimum(np.maximum(u, self.lim.u_min), self.lim.u_max), True
 
     def _hold(self, meas: dict) -> np.ndarray:
         """PI about the hold voltage on the pressure sensor, or on the force sensor
@@ -343,16 +381,25 @@ class PlatformForceControl:
         from platform_ctrl import kinetostatics as ks
         self.ks, self.g, self.ctrl, self.guard = ks, geometry, controller, guard
         self.R, self.p = np.eye(3), geometry.p_EE0.copy()
+        self.Jinv = ks.inverse_jacobian(geometry, self.R, self.p)     # J_EE^-1 at (R, p)
 
     def pose(self, t: float, meas: dict) -> tuple[np.ndarray, np.ndarray]:
         try:
-            self.R, self.p, _ = self.ks.forward_kinematics(self.g, self.g.rho_mid + np.asarray(meas["s"]),
-                                                           self.R, self.p)
+            self.R, self.p, _, self.Jinv = self.ks.forward_kinematics_jacobian(
+                self.g, self.g.rho_mid + np.asarray(meas["s"]), self.R, self.p)
         except Exception as exc:           # sensors that no pose explains
             if self.guard.reason is None:
                 self.guard.trip(t, f"forward kinematics of the measured strokes failed: {exc}")
         return self.R, self.p
 
     def leg_targets(self, w_EE: np.ndarray) -> np.ndarray:
-        """Q = J_EE^T w [N] at the last measured pose."""
-        return self.ks.leg_forces(self.g, self.R, self.p, np.asarray(w_EE, float))
+        """Q = J_EE^T w [N] (eq. 5.16) at the last measured pose, for the TCP wrench w [N, Nm]."""
+        w = np.asarray(w_EE, float)
+        if w.shape != (6,) or not np.isfinite(w).all():
+            raise InputError(f"wrench must be 6 finite numbers [N, Nm], got {w!r}")
+        return self.ks.leg_forces_of_jacobian(self.Jinv, w)
+
+    def tcp_wrench(self, Q: np.ndarray) -> np.ndarray:
+        """The TCP wrench [N, Nm] (K0 axes) of pushing leg forces Q [N] at the last measured
+        pose: w = J_EE^-T Q (eq. 5.16 inverted)."""
+        return self.Jinv.T @ np.asarray(Q, float)

@@ -72,6 +72,12 @@ def leg_forces_kernel(R, p, a, b, h_EE, w):
 
 
 @njit(cache=True)
+def leg_forces_of_jacobian(Jinv, w):
+    """Q = J_EE^T w (eq. 5.16) from a known J_EE^-1: solve J_EE^-T Q = w."""
+    return np.linalg.solve(np.ascontiguousarray(Jinv.T), w)
+
+
+@njit(cache=True)
 def _exp_so3(w):
     """Rotation matrix of the rotation vector w (Rodrigues)."""
     th = math.sqrt(w @ w)
@@ -88,7 +94,7 @@ def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
 
     Returns (R, p, iterations, residual [m], distance to singularity (smallest
     singular value of J^-1 with rotational columns / L_CHAR), largest
-    spherical-joint angle [rad]); iterations = -1 if not converged.
+    spherical-joint angle [rad], J_EE^-1 at (R, p)); iterations = -1 if not converged.
     """
     R = R0.copy()
     p = p0.copy()
@@ -105,13 +111,13 @@ def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
             for i in range(6):
                 c = (R[0, :] * u[i, 0] + R[1, :] * u[i, 1] + R[2, :] * u[i, 2]) @ u0[i]
                 ang = max(ang, math.acos(min(1.0, max(-1.0, c))))
-            return R, p, it, res, np.linalg.svd(Js)[1][-1], ang
+            return R, p, it, res, np.linalg.svd(Js)[1][-1], ang, Jinv
         if it == max_it:
             break
         t = np.linalg.solve(Jinv, r)
         p = p + t[:3]
         R = _exp_so3(t[3:]) @ R
-    return R, p, -1, res, 0.0, 0.0
+    return R, p, -1, res, 0.0, 0.0, np.zeros((6, 6))
 
 
 # ----------------------------------------------------------------- public, documented
@@ -193,16 +199,25 @@ def forward_kinematics(g: PlatformGeometry, rho: np.ndarray, R0: np.ndarray | No
     or needs spherical-joint angles past their limit (no reachable pose has
     these lengths).
     """
+    return forward_kinematics_jacobian(g, rho, R0, p0, min_distance)[:3]
+
+
+def forward_kinematics_jacobian(g: PlatformGeometry, rho: np.ndarray, R0: np.ndarray | None = None,
+                                p0: np.ndarray | None = None, min_distance: float = 1e-3
+                                ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """:func:`forward_kinematics` and J_EE^-1 (6x6, eq. 5.13) at the pose found, which
+    Newton's last iteration has computed anyway (the controller maps wrenches to leg
+    forces and back with it every cycle). Returns (R, p, iterations, J_EE^-1)."""
     rho = np.asarray(rho, dtype=float)
-    if rho.shape != (6,) or not np.all(np.isfinite(rho)):
+    if rho.shape != (6,) or not np.isfinite(rho).all():
         raise InputError(f"leg lengths must be 6 finite numbers [m], got {rho!r}")
-    if np.any(rho < g.rho_min - STROKE_SLACK_M) or np.any(rho > g.rho_max + STROKE_SLACK_M):
+    if rho.min() < g.rho_min - STROKE_SLACK_M or rho.max() > g.rho_max + STROKE_SLACK_M:
         raise InputError(f"leg lengths {np.round(rho * 1e3, 2).tolist()} mm lie outside the strokes "
                          f"{g.rho_min * 1e3:.1f}-{g.rho_max * 1e3:.1f} mm (+-{STROKE_SLACK_M * 1e3:.0f} mm): "
                          f"no pose of the platform has them")
     R0 = np.eye(3) if R0 is None else np.ascontiguousarray(R0, dtype=float)
     p0 = g.p_EE0 if p0 is None else np.asarray(p0, dtype=float)
-    R, p, it, res, dist, sph = fk_kernel(rho, R0, p0, g.a, g.b, g.h_EE, g.u0, FK_TOL_M, FK_MAX_IT)
+    R, p, it, res, dist, sph, Jinv = fk_kernel(rho, R0, p0, g.a, g.b, g.h_EE, g.u0, FK_TOL_M, FK_MAX_IT)
     if it < 0:
         raise SolverError(f"forward kinematics did not converge for leg lengths "
                           f"{np.round(rho * 1e3, 3).tolist()} mm (residual {res:.2e} m): "
@@ -213,7 +228,7 @@ def forward_kinematics(g: PlatformGeometry, rho: np.ndarray, R0: np.ndarray | No
         raise SolverError(f"forward kinematics: leg lengths {np.round(rho * 1e3, 3).tolist()} mm "
                           f"need spherical-joint angles up to {math.degrees(sph):.1f} deg "
                           f"(limit {math.degrees(g.joint_limit):.0f} deg): no reachable pose has them")
-    return R, p, it
+    return R, p, it, Jinv
 
 
 def actuator_limits(g: PlatformGeometry, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

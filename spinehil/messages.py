@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import math
 import struct
 import time
 from dataclasses import dataclass
@@ -81,7 +82,6 @@ class Codec:
 
     def __init__(self, key: bytes = b""):
         self.key = key
-        self._structs = {tid: struct.Struct("<" + "d" * (body_size(tid) // 8)) for tid in LAYOUTS}
 
     def _tag(self, data: bytes) -> bytes:
         if not self.key:
@@ -92,13 +92,13 @@ class Codec:
                t_send_ns: int | None = None) -> bytes:
         """Pack a message; ``values`` maps each field of the layout to its numbers (SI)."""
         tid = TYPE_OF[kind]
-        flat: list[float] = []
+        parts = []
         for name, n, _ in LAYOUTS[tid][1]:
-            v = np.asarray(values[name], dtype=float).ravel()
+            v = np.asarray(values[name], dtype="<f8").ravel()
             if v.size != n:
                 raise InputError(f"{kind}.{name}: expected {n} numbers, got {v.size}")
-            flat.extend(v.tolist())
-        body = self._structs[tid].pack(*flat)
+            parts.append(v)
+        body = np.concatenate(parts).tobytes()
         head = HEADER.pack(MAGIC, VERSION, tid, seq & 0xFFFFFFFF, float(t_sample),
                            time.time_ns() if t_send_ns is None else t_send_ns, len(body), flags)
         return head + body + self._tag(head + body)
@@ -120,8 +120,8 @@ class Codec:
         end = HEADER.size + blen
         if self.key and not hmac.compare_digest(self._tag(data[:end]), data[end:]):
             raise InputError(f"{LAYOUTS[tid][0]}: bad run token (not a process of this run)")
-        vals = np.array(self._structs[tid].unpack_from(data, HEADER.size))
-        if not np.all(np.isfinite(vals)) or not np.isfinite(t_s):
+        vals = np.frombuffer(data, "<f8", blen // 8, HEADER.size).copy()
+        if not np.isfinite(vals).all() or not math.isfinite(t_s):
             raise InputError(f"{LAYOUTS[tid][0]}: non-finite value in seq {seq}")
         fields, i = {}, 0
         for name, n, _ in LAYOUTS[tid][1]:

@@ -33,9 +33,11 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from platform_ctrl import kinetostatics as ks
 from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
+from platform_ctrl.plant import _log_so3
 from spinehil.errors import InputError
 from spinehil.messages import FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Message
 
@@ -114,10 +116,35 @@ def cross3(a, b) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def transport_K5_to_K6(w5: np.ndarray, p_65: np.ndarray) -> np.ndarray:
-    """A wrench [F; M about the K5 origin] -> the same wrench about the K6 origin (K6 axes)."""
+@njit(cache=True)
+def _tcp_to_K5(x, twist, p_EE0, R_0K5, p_0K5):
+    """TCP displacement x [m, rad] and TCP twist [m/s, rad/s, K0] -> (R of the TCP in K0,
+    R_K6_K5, p_K6_K5 [m], K5's twist seen from K6 [m/s, rad/s, K6 axes])."""
+    R = ks._exp_so3(np.ascontiguousarray(x[3:]))
+    p = p_EE0 + x[:3]
+    d = p_0K5 - p
+    v, om = twist[:3], twist[3:]
+    # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
+    vd = v + np.array([om[1] * d[2] - om[2] * d[1], om[2] * d[0] - om[0] * d[2], om[0] * d[1] - om[1] * d[0]])
+    tw = np.empty(6)
+    tw[:3] = -(R.T @ vd)
+    tw[3:] = -(R.T @ om)
+    return R, np.ascontiguousarray(R.T @ R_0K5), R.T @ d, tw
+
+
+@njit(cache=True)
+def _K5_to_tcp(w5, R, p65):
+    """A wrench on C5 [N, Nm about K5, K6 axes] -> minus it (on C6, the platform) about
+    the TCP (the K6 origin) in K0 axes (eq. 2.1's reaction)."""
     F, M = w5[:3], w5[3:]
-    return np.concatenate([F, M + cross3(p_65, F)])
+    M6 = M + np.array([p65[1] * F[2] - p65[2] * F[1], p65[2] * F[0] - p65[0] * F[2], p65[0] * F[1] - p65[1] * F[0]])
+    out = np.empty(6)
+    out[:3] = -(R @ F)
+    out[3:] = -(R @ M6)
+    return out
+
+
+_NO_TWIST = np.zeros(6)
 
 
 def wrench_on_tcp(wrench, x: np.ndarray, twist: np.ndarray | None, p_EE0: np.ndarray, R_0K5: np.ndarray,
@@ -125,22 +152,14 @@ def wrench_on_tcp(wrench, x: np.ndarray, twist: np.ndarray | None, p_EE0: np.nda
     """What a C5-C6 element puts on C6 (the platform) at TCP displacement x = [dp (m), rotation
     vector (rad)] from the neutral TCP p_EE0 and TCP twist [m/s, rad/s, K0] (None: static), at
     the TCP in K0 axes [N, Nm]. ``wrench(R_K6_K5, p_K6_K5, twist)`` is the element's wrench on C5
-    about K5 (K6 axes), K5 fixed in K0 at (R_0K5, p_0K5); ``load_5`` a load on C5 added to it."""
-    from platform_ctrl.kinetostatics import _exp_so3
-    R = _exp_so3(np.ascontiguousarray(x[3:]))
-    p = p_EE0 + x[:3]
-    R65 = R.T @ R_0K5
-    p65 = R.T @ (p_0K5 - p)
-    tw = None
-    if twist is not None:
-        v, om = twist[:3], twist[3:]
-        # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
-        tw = np.concatenate([-R.T @ (v + cross3(om, p_0K5 - p)), -R.T @ om])
-    w5 = wrench(np.ascontiguousarray(R65), p65, tw)
+    about K5 (K6 axes), K5 fixed in K0 at (R_0K5, p_0K5); ``load_5`` a load on C5 added to it.
+    The frame changes are compiled (they cost ~40 us per call in numpy, 1.6 calls per cycle)."""
+    R, R65, p65, tw = _tcp_to_K5(np.asarray(x, float), _NO_TWIST if twist is None else np.asarray(twist, float),
+                                 p_EE0, R_0K5, p_0K5)
+    w5 = wrench(R65, p65, None if twist is None else tw)
     if load_5 is not None:
         w5 = w5 + load_5
-    w6 = -transport_K5_to_K6(w5, p65)            # on C6 = on the platform, about the TCP
-    return np.concatenate([R @ w6[:3], R @ w6[3:]])
+    return _K5_to_tcp(np.ascontiguousarray(w5, float), R, p65)
 
 
 # ------------------------------------------------------------------ rig
@@ -257,6 +276,37 @@ class ReplayRigNode:
 
 # ------------------------------------------------------------------ model
 
+STEP_LIMIT = np.array([5e-4] * 3 + [1e-2] * 3)     # [m, rad] at most 0.5 mm / 0.6 deg per Newton step
+RESIDUAL_SCALE = np.array([1.0] * 3 + [10.0] * 3)  # residual norm: N and Nm / 0.1 m
+RESIDUAL_TOL = 1e-3                                 # [N] the coupling's balance counts as met
+
+
+@njit(cache=True)
+def _residual_norm(r):
+    """The coupling residual's size [N]: forces and moments / 0.1 m (RESIDUAL_SCALE)."""
+    acc = 0.0
+    for i in range(6):
+        acc += (r[i] * RESIDUAL_SCALE[i]) ** 2
+    return math.sqrt(acc)
+
+
+@njit(cache=True)
+def _coupling_newton(K_t, K_c, P, r):
+    A = 0.5 * (K_t + K_t.T)
+    for i in range(6):
+        A[i, i] += K_c[i] + P[i]
+    return np.minimum(np.maximum(np.linalg.solve(A, r), -STEP_LIMIT), STEP_LIMIT)
+
+
+def _coupling_step(K_t: np.ndarray, K_c: np.ndarray, P: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+    """One Newton step [m, rad] on the virtual C6 for the coupling residual r [N, Nm]:
+    (sym(K_t) + K_c + P)^-1 r, clipped to STEP_LIMIT; None when r is already within
+    RESIDUAL_TOL (compiled: in numpy it cost ~60 us a cycle)."""
+    if _residual_norm(r) < RESIDUAL_TOL:
+        return None
+    return _coupling_newton(K_t, K_c, P, r)
+
+
 class ModelNode:
     """The C5-C6 model as a node: measured TCP pose and twist -> target wrench of the legs.
 
@@ -347,7 +397,6 @@ class ModelNode:
         twist is zero, so static poses and loads are the segment's exactly; the
         coupling only softens the dynamics.
         """
-        from platform_ctrl.plant import _log_so3
         R, p = ks.pose_matrix(pose)
         x = np.concatenate([p - self.g.p_EE0, _log_so3(np.ascontiguousarray(R))])
         if self.x_v is None:
@@ -369,9 +418,6 @@ class ModelNode:
             self.t_prev = t_sample
         P = self.K_c * VIRTUAL_TAU / dt
         x_prev = self.x_v.copy()
-        A = 0.5 * (self.K_t + self.K_t.T) + np.diag(self.K_c + P)
-        lim = np.array([5e-4] * 3 + [1e-2] * 3)          # at most 0.5 mm / 0.6 deg per step
-        scale = np.array([1.0] * 3 + [10.0] * 3)         # residual norm: N and Nm / 0.1 m
 
         def resid(xv):
             W = self.wrench_on_platform(xv)
@@ -388,13 +434,13 @@ class ModelNode:
         it = 0
         while it < NEWTON_STEPS:
             it += 1
-            if np.linalg.norm(r * scale) < 1e-3:
+            step = _coupling_step(self.K_t, self.K_c, P, r)
+            if step is None:
                 break
-            step = np.clip(np.linalg.solve(A, r), -lim, lim)
             improved = False
             for _ in range(3):                           # backtrack if the residual grows
                 W_n, r_n = resid(self.x_v + step)
-                if np.linalg.norm(r_n * scale) < np.linalg.norm(r * scale):
+                if _residual_norm(r_n) < _residual_norm(r):
                     improved = True
                     break
                 step = 0.5 * step
@@ -404,7 +450,6 @@ class ModelNode:
                 # a stale tangent (a contact engaged since): refresh it whole, try again
                 for j in range(6):
                     self._tangent_column(j)
-                A = 0.5 * (self.K_t + self.K_t.T) + np.diag(self.K_c + P)
                 refreshed = True
                 it -= 1
             else:
@@ -542,12 +587,14 @@ class ControllerNode:
         self.deadlines["sensors"].seen(now)
         sat = msg["saturated"].reshape(6, 3) > 0.5
         self.meas = {"Q": msg["Q"], "p": msg["p"], "s": msg["s"], "saturated": sat}
+        R_prev = self.pfc.R
         R, p = self.pfc.pose(now, self.meas)
         new = ks.pose_vector(R, p)
         dt = max(msg.t_sample - self.t_sample, 1e-4) if self.t_sample else 1e-3
         a = 0.2                                   # ~5 ms filter of the finite-difference twist
-        d = (new - self.pose) / dt
-        self.twist = (1 - a) * self.twist + a * np.concatenate([d[:3], _omega(self.pose[3:], new[3:], dt)])
+        v = (new[:3] - self.pose[:3]) / dt
+        omega = _log_so3(np.ascontiguousarray(R @ R_prev.T)) / dt     # [rad/s], K0
+        self.twist = (1 - a) * self.twist + a * np.concatenate([v, omega])
         self.pose, self.t_sample = new, msg.t_sample
         self.t_pose_ns = time.time_ns()
         out = self.codec.encode("pose", self.seq["pose"], msg.t_sample, {"pose": self.pose, "twist": self.twist},
@@ -665,8 +712,7 @@ class ControllerNode:
 
     def weight_wrench(self) -> np.ndarray:
         """What the legs add to carry the platform's own weight (at the TCP, K0 axes)."""
-        R, p = ks.pose_matrix(self.pose)
-        r = R @ (self.g.com_P - np.array([0.0, 0.0, self.g.h_EE]))
+        r = self.pfc.R @ (self.g.com_P - np.array([0.0, 0.0, self.g.h_EE]))
         W = self.g.mass * G
         return np.array([0.0, 0.0, W, r[1] * W, -r[0] * W, 0.0])     # F = (0, 0, W), M = r x F
 
@@ -700,8 +746,7 @@ class ControllerNode:
         self.latency = (time.time_ns() - self.t_pose_ns) * 1e-9
         dt = 0.0 if self.last_control is None else now - self.last_control
         self.last_control = now
-        R, p = ks.pose_matrix(self.pose)
-        measured = ks.wrench_of_leg_forces(self.g, R, p, self.meas["Q"]) - w_weight
+        measured = self.pfc.tcp_wrench(self.meas["Q"]) - w_weight
         out.append(("status", self.codec.encode(
             "status", self.seq["status"], self.t_sample,
             {"target": w, "measured": measured, "Q_target": Q_T, "loop_dt": [dt], "latency": [self.latency],
@@ -717,14 +762,6 @@ class ControllerNode:
             self.announced = True
             return self.control(now, check=False)
         return []
-
-
-def _omega(a0: np.ndarray, a1: np.ndarray, dt: float) -> np.ndarray:
-    """Angular velocity [rad/s] (K0) between two Bryant-angle sets dt apart."""
-    from vertebra_model.parameters import bryant_matrix
-    R0, R1 = bryant_matrix(a0), bryant_matrix(a1)
-    from platform_ctrl.plant import _log_so3
-    return _log_so3(np.ascontiguousarray(R1 @ R0.T)) / dt
 
 
 # ------------------------------------------------------------------ supervisor
