@@ -29,6 +29,13 @@ from spinehil.messages import STATES, Codec, keys
 # SCHED_FIFO priorities of a run with rt_priority: the force loop first, then the rig's
 # sampling; the model, supervisor, recorder and display share what is left
 RT_PRIORITY = {"controller": 80, "rig": 70}
+# DECISION: under the normal scheduler the recorder runs at nice 10, so that on a
+# busy machine the 1 kHz loop (rig, controller, model) wins the CPU and the recorder
+# works off its zenoh FIFO (2^18 samples) a little later: on this 2-core machine
+# periods > 2 ms fell from 2.8 % to 1.4 %, the recorder still lagged at most 30 ms
+# and lost nothing. Not with --rt: beside two SCHED_FIFO loops a niced recorder fell
+# 340 ms behind (p99), more than a SIGKILL may lose (one flush, 100 ms).
+NICE = {"recorder": 10}
 
 
 def free_port() -> int:
@@ -37,10 +44,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _spawn(args: list[str], log: Path) -> subprocess.Popen:
+def _spawn(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
     f = open(log, "w")
     return subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            preexec_fn=(lambda: os.nice(nice)) if nice else None)
 
 
 def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: str = "sim",
@@ -50,7 +58,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     """One run; returns the summary (also written to OUT/summary.json). ``implant``
     (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen).
     ``rt_priority``: run rig and controller under SCHED_FIFO (:data:`RT_PRIORITY`) where the
-    system allows it (Linux, CAP_SYS_NICE); the others keep the normal scheduler."""
+    system allows it (Linux, CAP_SYS_NICE); the others keep the normal scheduler. Without it
+    the recorder runs niced (:data:`NICE`)."""
     from spinehil.lockstep import implant_name
     from spinehil.protocol import load_protocol
     proto = load_protocol(protocol_name)
@@ -94,7 +103,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                     "--implant", implant, *rt[n]]
         else:
             args = ["-m", "spinehil.realtime", n, *common, "--deadline-ms", str(deadline_ms), *rt[n]]
-        procs[n] = _spawn(args, out / f"{n}.log")
+        procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out)}
     if mode == "implant":
         summary["implant"] = implant
