@@ -135,7 +135,7 @@ def _tcp_to_K5(x, twist, p_EE0, R_0K5, p_0K5):
 @njit(cache=True)
 def _K5_to_tcp(w5, R, p65):
     """A wrench on C5 [N, Nm about K5, K6 axes] -> minus it (on C6, the platform) about
-    the TCP (the K6 origin) in K0 axes (eq. 2.1's reaction)."""
+    the TCP (the K6 origin) in K0 axes: the reaction on the platform."""
     F, M = w5[:3], w5[3:]
     M6 = M + np.array([p65[1] * F[2] - p65[2] * F[1], p65[2] * F[0] - p65[0] * F[2], p65[0] * F[1] - p65[1] * F[0]])
     out = np.empty(6)

@@ -154,6 +154,33 @@ def test_thesis_controller_commands_stay_in_range_for_wild_inputs(models):
         assert np.all(np.isfinite(u)) and 0.0 <= u[0] <= 10.0
 
 
+def test_guard_fast_path_agrees_with_the_limits_it_words(models):
+    # the compiled all-within pass decides; the Python path only words the violation:
+    # on random samples (half of them out of some limit) check() is None exactly when
+    # every limit written out here holds
+    guard = Guard(models[:2], expect_noise=False)
+    lim = guard.lim
+    rng = np.random.default_rng(4)
+    n_out = 0
+    for _ in range(2000):
+        Q = rng.normal(0, 700, 2)
+        p = rng.uniform(0, 6.4e5, 2)
+        s = rng.normal(0, 0.012, 2)
+        F_T = rng.normal(0, 600, 2)
+        sat = rng.random((2, 3)) < 0.02
+        if rng.random() < 0.02:
+            Q[0] = np.nan
+        pull, push = envelope(s)
+        ok = (np.all(np.isfinite(Q)) and not sat.any() and np.all(p <= lim.p_max)
+              and np.all(np.abs(s) <= lim.stroke) and np.all(np.abs(Q) <= lim.load_cell)
+              and np.all((pull + lim.envelope_margin <= F_T) & (F_T <= push - lim.envelope_margin))
+              and np.all(np.abs(F_T) <= lim.load_cell))
+        why = guard.check(0.0, {"Q": Q, "p": p, "s": s, "saturated": sat}, F_T)
+        assert (why is None) == ok, (why, Q, p, s, F_T, sat)
+        n_out += not ok
+    assert 200 < n_out < 1800
+
+
 @pytest.mark.parametrize("name", list(scenarios(short=True)))
 def test_every_thesis_scenario_runs_short_for_both_controllers(models, name):
     """The thesis's experiments (Figs. 4.31-4.35, 5.6-5.10) in short mode: both

@@ -47,6 +47,18 @@ def test_ik_fk_round_trip(g):
         assert it <= 6
 
 
+def test_forward_kinematics_hands_back_the_jacobian_at_its_pose(g):
+    # the controller maps wrenches to leg forces with this J_EE^-1: it must be the one
+    # at the pose found, and leg forces through it must match leg_forces there
+    w = np.array([20.0, -20.0, -49.0, 1.8, 0.5, -0.3])
+    for pose in random_poses(g, 10, seed=2):
+        R, p = ks.pose_matrix(pose)
+        p = p + g.p_EE0
+        R2, p2, _, Jinv = ks.forward_kinematics_jacobian(g, ks.inverse_kinematics(g, R, p))
+        assert np.abs(Jinv - ks.inverse_jacobian(g, R2, p2)).max() < 1e-12
+        assert ks.leg_forces_of_jacobian(Jinv, w) == pytest.approx(ks.leg_forces(g, R2, p2, w), abs=1e-9)
+
+
 def test_inverse_jacobian_against_finite_differences(g):
     for pose in random_poses(g, 5, seed=1):
         R, p = ks.pose_matrix(pose)
