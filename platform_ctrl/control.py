@@ -24,7 +24,6 @@ from numba import njit
 
 from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.control_kernels import improved_step, pack
-from spinehil.errors import InputError
 
 log = logging.getLogger("spinehil.control")
 
@@ -192,9 +191,7 @@ class Guard:
                 if len(self._u_hist) > HOLD_HISTORY:
                     self._u_hist.pop(0)
                 return u_ok, True
-        if self.reason is not None:
-            return self._hold(meas), False
-        return np.minimum(np.maximum(u, self.lim.u_min), self.lim.u_max), True
+        return self._hold(meas), False
 
     def _hold(self, meas: dict) -> np.ndarray:
         """PI about the hold voltage on the pressure sensor, or on the force sensor
@@ -394,10 +391,7 @@ class PlatformForceControl:
 
     def leg_targets(self, w_EE: np.ndarray) -> np.ndarray:
         """Q = J_EE^T w [N] (eq. 5.16) at the last measured pose, for the TCP wrench w [N, Nm]."""
-        w = np.asarray(w_EE, float)
-        if w.shape != (6,) or not np.isfinite(w).all():
-            raise InputError(f"wrench must be 6 finite numbers [N, Nm], got {w!r}")
-        return self.ks.leg_forces_of_jacobian(self.Jinv, w)
+        return self.ks.leg_forces_of_jacobian(self.Jinv, self.ks.checked_wrench(w_EE))
 
     def tcp_wrench(self, Q: np.ndarray) -> np.ndarray:
         """The TCP wrench [N, Nm] (K0 axes) of pushing leg forces Q [N] at the last measured

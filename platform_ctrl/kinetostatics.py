@@ -65,16 +65,16 @@ def ik_jacobian(R, p, a, b, h_EE):
 
 
 @njit(cache=True)
-def leg_forces_kernel(R, p, a, b, h_EE, w):
-    """Leg lengths, J_EE^-1 and the leg forces Q = J_EE^T w (eq. 5.16) for a target wrench w."""
-    rho, Jinv = ik_jacobian(R, p, a, b, h_EE)
-    return rho, Jinv, np.linalg.solve(Jinv.T, w)
-
-
-@njit(cache=True)
 def leg_forces_of_jacobian(Jinv, w):
     """Q = J_EE^T w (eq. 5.16) from a known J_EE^-1: solve J_EE^-T Q = w."""
     return np.linalg.solve(np.ascontiguousarray(Jinv.T), w)
+
+
+@njit(cache=True)
+def leg_forces_kernel(R, p, a, b, h_EE, w):
+    """Leg lengths, J_EE^-1 and the leg forces Q = J_EE^T w (eq. 5.16) for a target wrench w."""
+    rho, Jinv = ik_jacobian(R, p, a, b, h_EE)
+    return rho, Jinv, leg_forces_of_jacobian(Jinv, w)
 
 
 @njit(cache=True)
@@ -155,10 +155,15 @@ def leg_forces(g: PlatformGeometry, R: np.ndarray, p: np.ndarray, w: np.ndarray)
     """Pushing leg forces Q = J_EE^T w_EE [N] (eq. 5.16) for the wrench w = [F (N); M (Nm)]
     the platform is to exert at the TCP."""
     _check_pose(R, p)
+    return leg_forces_kernel(R, p, g.a, g.b, g.h_EE, checked_wrench(w))[2]
+
+
+def checked_wrench(w) -> np.ndarray:
+    """w as a float array, or InputError unless it is 6 finite numbers [N, Nm]."""
     w = np.asarray(w, dtype=float)
-    if w.shape != (6,) or not np.all(np.isfinite(w)):
+    if w.shape != (6,) or not np.isfinite(w).all():
         raise InputError(f"wrench must be 6 finite numbers [N, Nm], got {w!r}")
-    return leg_forces_kernel(R, p, g.a, g.b, g.h_EE, w)[2]
+    return w
 
 
 def wrench_of_leg_forces(g: PlatformGeometry, R: np.ndarray, p: np.ndarray,

@@ -40,6 +40,7 @@ from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformFor
 from platform_ctrl.plant import _log_so3
 from spinehil.errors import InputError
 from spinehil.messages import FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Message
+from vertebra_model import kernels as vkernels
 
 G = 9.81
 # Virtual coupling (ModelNode.target): N/m x3, Nm/rad x3, and its damping ratio
@@ -125,7 +126,7 @@ def _tcp_to_K5(x, twist, p_EE0, R_0K5, p_0K5):
     d = p_0K5 - p
     v, om = twist[:3], twist[3:]
     # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
-    vd = v + np.array([om[1] * d[2] - om[2] * d[1], om[2] * d[0] - om[0] * d[2], om[0] * d[1] - om[1] * d[0]])
+    vd = v + vkernels.cross(om, d)
     tw = np.empty(6)
     tw[:3] = -(R.T @ vd)
     tw[3:] = -(R.T @ om)
@@ -137,7 +138,7 @@ def _K5_to_tcp(w5, R, p65):
     """A wrench on C5 [N, Nm about K5, K6 axes] -> minus it (on C6, the platform) about
     the TCP (the K6 origin) in K0 axes: the reaction on the platform."""
     F, M = w5[:3], w5[3:]
-    M6 = M + np.array([p65[1] * F[2] - p65[2] * F[1], p65[2] * F[0] - p65[0] * F[2], p65[0] * F[1] - p65[1] * F[0]])
+    M6 = M + vkernels.cross(p65, F)
     out = np.empty(6)
     out[:3] = -(R @ F)
     out[3:] = -(R @ M6)
