@@ -152,32 +152,34 @@ def bench_control(models_by_actuator: list, names: list[str] | None = None, shor
 
 
 def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), progress: bool = True) -> dict:
-    """Each virtual-specimen protocol in lockstep (every plant effect on) with the virtual
-    coupling stiffness K_c scaled: stable if the whole protocol runs without a safe
-    state. The margin is the largest scale that stays stable (gain margin >= it and
-    < the next scale)."""
+    """Each virtual-specimen and implant protocol in lockstep (every plant effect on; an
+    implant protocol with the implant its file names) with the virtual coupling's
+    stiffness K_c scaled (its damper as it is): stable if the whole protocol runs
+    without a safe state. The margin is the largest scale that stays stable (gain
+    margin >= it and < the next scale)."""
     import sys
 
     from spinehil import lockstep
-    from spinehil.nodes import COUPLING_STIFFNESS
+    from spinehil.nodes import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
     from spinehil.protocol import PROTOCOL_DIR, load_protocol
 
     if names is None:
         names = []
         for p in sorted(PROTOCOL_DIR.glob("*.toml")):
             try:
-                if load_protocol(p.stem).mode == "virtual":
+                if load_protocol(p.stem).mode in ("virtual", "implant"):
                     names.append(p.stem)
             except Exception:          # the static Moroney case file is not a HIL protocol
                 continue
     out: dict[str, Any] = {"machine": machine(), "coupling_N_per_m_Nm_per_rad": COUPLING_STIFFNESS.tolist(),
+                           "articulating_coupling_Nm_per_rad": ARTICULATING_COUPLING_NM_PER_RAD,
                            "protocols": {}}
     for name in names:
         rows = []
         for sc in scales:
             proto = load_protocol(name)
             ls = lockstep.build(proto)
-            ls.model.K_c = COUPLING_STIFFNESS * sc
+            ls.model.K_c = ls.model.K_c * sc
             ls.sup.arm()
             ls.sup.start(0.0)
             t0 = time.perf_counter()

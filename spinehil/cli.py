@@ -143,7 +143,8 @@ def cmd_bench(args) -> int:
     if args.target == "stability":
         from spinehil.bench import bench_stability
         res = bench_stability()
-        print(f"virtual coupling K_c = {res['coupling_N_per_m_Nm_per_rad']} (N/m x3, Nm/rad x3); lockstep, all effects")
+        print(f"virtual coupling K_c = {res['coupling_N_per_m_Nm_per_rad']} (N/m x3, Nm/rad x3), "
+              f"{res['articulating_coupling_Nm_per_rad']:g} Nm/rad for an articulating implant; lockstep, all effects")
         for name, r in res["protocols"].items():
             runs = ", ".join(f"x{x['scale']:g} {'stable' if x['stable'] else 'unstable at %.2f s' % x['ran_s']}"
                              for x in r["runs"])

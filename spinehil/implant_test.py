@@ -29,6 +29,11 @@ from spinehil.errors import InputError
 
 DEG = np.pi / 180.0
 AXES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+# [s] the implant's load is the load cells' mean over this window up to each instant.
+# DECISION: a stiff implant (the ball and socket's 10 kN/mm lining) rings in the force
+# loop at ~170 Hz, +-5 N in Fz (std 4-5 N over a hold); one sample would report that
+# ringing. 12 ms holds two of its periods and moves 2 deg of a 0.5 Hz cycle.
+LOAD_WINDOW_S = 0.012
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
@@ -89,17 +94,25 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     R_ref, p_ref = _c5_in_c6(np.concatenate([ls.ctrl.g.p_EE0, np.zeros(3)]), R_0K5, p_0K5)
     samples = {}
     todo = [int(round(t / ls.dt)) for t, _, _ in inst]
+    n_avg = max(1, int(round(LOAD_WINDOW_S / ls.dt)))
+    window = {k - i: k for k in todo for i in range(n_avg)}   # sample -> the instant it belongs to
+    sums: dict[int, np.ndarray] = {}
 
     def tap(l):
-        if l.k in todo:
+        if l.k in window:
             c = l.ctrl
             R, p = ks.pose_matrix(c.pose)
             F_tcp = ks.wrench_of_leg_forces(c.g, R, p, c.meas["Q"]) - c.weight_wrench()
             R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
             F6, M6 = R.T @ F_tcp[:3], R.T @ F_tcp[3:]
             w5 = np.concatenate([F6, M6 - np.cross(p65, F6)])      # implant on C5, about K5
+            k = window[l.k]
+            sums[k] = sums.get(k, 0.0) + w5 / n_avg
+        if l.k in todo:
+            c = l.ctrl
+            R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
             samples[l.k] = {"load": l.model.load.copy(), "motion": _motion(R65, p65, R_ref, p_ref),
-                            "implant_wrench": w5, "fault": c.guard.reason}
+                            "implant_wrench": sums[l.k], "fault": c.guard.reason}
             if progress:
                 print(f"  t = {l.now:6.2f} s  sampled", flush=True)
 
@@ -144,7 +157,8 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     return {"protocol": proto.name, "implant": name, "effects": effects, "instants": rows,
             "rotation_error_deg_max": float(max(rot_err)),
             "notes": "motion: C5 on C6 from the intact unloaded pose, K6 axes (mm, deg); implant load "
-                     "from the load cells (legs' TCP wrench minus weight) on C5 about K5; shares: "
+                     "from the load cells (legs' TCP wrench minus weight, averaged over the "
+                     f"{1e3 * LOAD_WINDOW_S:.0f} ms up to the instant) on C5 about K5; shares: "
                      "the carrier's compression / applied compression and its moment about K5 on "
                      "the principal axis / applied moment; models: static equilibria at the same load"}
 

@@ -61,6 +61,9 @@ SHARE_TAU = 0.1           # [s] implant mode: time constant of the implant-share
 SHARE_AXES = ("all", "forces")
 # implant mode with an articulating implant: damping ratio of the coupling's rotations
 ARTICULATING_DAMPING_RATIO = 0.3
+# ... and the coupling's rotational stiffness [Nm/rad] (the translations have none: the
+# virtual C6 turns about the implant's centre). DECISION (2026-12-16): see ModelNode.
+ARTICULATING_COUPLING_NM_PER_RAD = 120.0
 # Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
 # good sample (15 ms + one cycle), issue 5.
 DEADLINE_S = 0.015
@@ -283,29 +286,30 @@ RESIDUAL_TOL = 1e-3                                 # [N] the coupling's balance
 
 
 @njit(cache=True)
-def _residual_norm(r):
-    """The coupling residual's size [N]: forces and moments / 0.1 m (RESIDUAL_SCALE)."""
+def _residual_norm(r, scale):
+    """The coupling residual's size [N]: forces and moments / 0.1 m (``scale``, RESIDUAL_SCALE)."""
     acc = 0.0
-    for i in range(6):
-        acc += (r[i] * RESIDUAL_SCALE[i]) ** 2
+    for i in range(r.shape[0]):
+        acc += (r[i] * scale[i]) ** 2
     return math.sqrt(acc)
 
 
 @njit(cache=True)
-def _coupling_newton(K_t, K_c, P, r):
+def _coupling_newton(K_t, K_c, P, r, limit):
     A = 0.5 * (K_t + K_t.T)
-    for i in range(6):
+    for i in range(r.shape[0]):
         A[i, i] += K_c[i] + P[i]
-    return np.minimum(np.maximum(np.linalg.solve(A, r), -STEP_LIMIT), STEP_LIMIT)
+    return np.minimum(np.maximum(np.linalg.solve(A, r), -limit), limit)
 
 
-def _coupling_step(K_t: np.ndarray, K_c: np.ndarray, P: np.ndarray, r: np.ndarray) -> np.ndarray | None:
-    """One Newton step [m, rad] on the virtual C6 for the coupling residual r [N, Nm]:
-    (sym(K_t) + K_c + P)^-1 r, clipped to STEP_LIMIT; None when r is already within
-    RESIDUAL_TOL (compiled: in numpy it cost ~60 us a cycle)."""
-    if _residual_norm(r) < RESIDUAL_TOL:
+def _coupling_step(K_t: np.ndarray, K_c: np.ndarray, P: np.ndarray, r: np.ndarray,
+                   scale: np.ndarray = RESIDUAL_SCALE, limit: np.ndarray = STEP_LIMIT) -> np.ndarray | None:
+    """One Newton step [m, rad] on the virtual C6's coordinates for the coupling residual
+    r [N, Nm]: (sym(K_t) + K_c + P)^-1 r, clipped to ``limit`` (STEP_LIMIT); None when r
+    is already within RESIDUAL_TOL (compiled: in numpy it cost ~60 us a cycle)."""
+    if _residual_norm(r, scale) < RESIDUAL_TOL:
         return None
-    return _coupling_newton(K_t, K_c, P, r)
+    return _coupling_newton(K_t, K_c, P, r, limit)
 
 
 class ModelNode:
@@ -314,10 +318,11 @@ class ModelNode:
     ``tissues``: a :class:`vertebra_model.model.Segment` (the whole segment for the
     virtual mode, one without its disc for the implant mode) or anything with its
     ``wrench(R_K6_K5, p_K6_K5, twist)``. ``share_axes`` (implant mode): how the
-    implant's share is taken over (see :meth:`target`): ``all`` six axes, or
-    ``forces`` for an articulating implant (ball and socket) that transmits
-    forces through its centre ``share_centre`` [m, K6] and no moment beyond its
-    friction: the share's moment is then that of its forces about the TCP.
+    implant's share is taken over (see :meth:`target`): ``all`` six axes (a
+    low-pass of the tissues' wrench at the measured pose), or ``forces`` for an
+    articulating implant (ball and socket) that transmits forces through its
+    centre ``share_centre`` [m, K6] and no moment beyond its friction: the virtual
+    C6 then turns about that centre and the implant takes the forces at once.
     """
 
     def __init__(self, tissues, geometry, codec: Codec, mode: str = "virtual", name: str = "cylinder",
@@ -336,18 +341,19 @@ class ModelNode:
         k_c = COUPLING_STIFFNESS if coupling is None else np.asarray(coupling, float)
         self.K_c = k_c.copy()
         self.D_c = 2 * COUPLING_DAMPING_RATIO * np.sqrt(k_c * np.array([5.0] * 3 + [0.03] * 3))
-        self.x_v = None
+        self.q = None                  # the virtual C6's coordinates (see _x_v)
         self.twist_f = np.zeros(6)     # the twist, low-passed at DAMPER_CUTOFF_HZ (the damper's input)
         self.dt_nominal = 1e-3         # [s] the pose period
         self.t_prev = None             # sample time of the last pose answered [s]
         self.t_share = None            # ... and of the last update of the implant share
-        self.K_t = np.zeros((6, 6))
+        self.K_t = None                # -dg/dq, the coupling's tangent
         self.k_col = 0
         self.n_cycle = 0
         self.W_v = np.zeros(6)
         self._W_at = None              # (x_v, load) at which W_v was evaluated
         self.share = np.zeros(6)       # implant mode: what the implant carries (N, Nm at the TCP, K0)
         self.share_tau = SHARE_TAU
+        self.centre_f = None           # articulating implant: its centre [m, K0], low-passed
         if share_axes not in SHARE_AXES:
             raise InputError(f"model node: share_axes {share_axes!r}: expected one of {', '.join(SHARE_AXES)}")
         if share_axes == "forces" and share_centre is None:
@@ -360,6 +366,14 @@ class ModelNode:
             # tripped. A rendered rotational damper (0.3 of critical against the coupling
             # and the platform's inertia; none on translations, which the ball holds) cures
             # that; at 0.1 it already ran. (In virtual mode a damper at 0.7 destabilised.)
+            # DECISION (2026-12-16): the coupling's rotations 6x stiffer than in virtual
+            # mode (ARTICULATING_COUPLING_NM_PER_RAD): the platform's rotation sees the
+            # tissues in series with it, and the muscles' hysteresis acts through that
+            # series stiffness (0.5 Hz flexion peak of the TCP over 3 cycles, every effect
+            # on: 3.73 / 3.44 / 3.13 / 2.79 deg at 20 / 60 / 120 / 240 Nm/rad against
+            # 2.48 deg from the statics; at 480 Nm/rad a limit tripped: gain margin 2-4).
+            if coupling is None:
+                self.K_c[3:] = ARTICULATING_COUPLING_NM_PER_RAD
             self.D_c = np.r_[np.zeros(3), 2 * ARTICULATING_DAMPING_RATIO * np.sqrt(self.K_c[3:] * 0.03)]
 
     def on_state(self, payload: bytes, now: float) -> list:
@@ -373,11 +387,33 @@ class ModelNode:
         x = [dp (m), rotation vector (rad)] from neutral, at the TCP in K0 axes."""
         return wrench_on_tcp(self.tissues.wrench, x, twist, self.g.p_EE0, self.R_0K5, self.p_0K5, self.load)
 
+    def _x_v(self, q: np.ndarray) -> np.ndarray:
+        """The virtual C6's TCP displacement x_v [m, rad] for its coordinates q: x_v itself, or
+        (articulating implant) the rotation vector [rad, K0] of a virtual C6 turned about the
+        implant's centre, at ``centre_f`` [m, K0]: where it is measured, low-passed (SHARE_TAU).
+        DECISION: low-passed, not as measured: the virtual translation as measured renders the
+        facets' stiffness straight against the stiff ball (10 kN/mm), and the target rang at
+        ~170 Hz (the 3 ms hose delay) with the legs off their targets by 18 N, 0.7 Nm."""
+        if self.share_centre is None:
+            return q
+        R_v = ks._exp_so3(np.ascontiguousarray(q))
+        return np.concatenate([self.centre_f - R_v @ self.share_centre - self.g.p_EE0, q])
+
+    def _generalized(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W(x_v), g): the wrench on the platform at x_v [N, Nm at the TCP, K0] and its
+        generalized force on q: W itself, or its moment about the implant's centre [Nm]."""
+        W = self.wrench_on_platform(self._x_v(q))
+        if self.share_centre is None:
+            return W, W
+        R_v = ks._exp_so3(np.ascontiguousarray(q))
+        return W, W[3:] - cross3(R_v @ self.share_centre, W[:3])
+
     def _tangent_column(self, j: int) -> None:
-        h = 2e-6 if j < 3 else 2e-5
-        d = np.zeros(6)
+        """Column j of K_t = -dg/dq at the virtual C6 (central differences)."""
+        h = 2e-6 if (len(self.q) == 6 and j < 3) else 2e-5
+        d = np.zeros(len(self.q))
         d[j] = h
-        self.K_t[:, j] = -(self.wrench_on_platform(self.x_v + d) - self.wrench_on_platform(self.x_v - d)) / (2 * h)
+        self.K_t[:, j] = -(self._generalized(self.q + d)[1] - self._generalized(self.q - d)[1]) / (2 * h)
 
     def target(self, pose: np.ndarray, twist: np.ndarray, t_sample: float | None = None) -> np.ndarray:
         """The legs' target wrench at the TCP, K0 axes [N, Nm] through the virtual coupling.
@@ -397,68 +433,87 @@ class ModelNode:
         the lagging force loop, a damper destabilised it). At rest x = x_v and the
         twist is zero, so static poses and loads are the segment's exactly; the
         coupling only softens the dynamics.
+
+        Implant mode: the coupling also holds the implant's share (see below). For an
+        articulating implant (``share_axes`` ``forces``) the virtual C6 is not free in
+        six axes: it turns about the implant's centre, which stays where it is
+        measured (the implant holds it), and the coupling acts on the rotation only:
+        g(q) + K_c,rot (theta - q) = 0 with g the moment of W(x_v) about the centre.
         """
         R, p = ks.pose_matrix(pose)
         x = np.concatenate([p - self.g.p_EE0, _log_so3(np.ascontiguousarray(R))])
-        if self.x_v is None:
-            self.x_v = x.copy()
-            for j in range(6):
-                self._tangent_column(j)
-        else:                                   # refresh one column every TANGENT_EVERY cycles
-            self.n_cycle += 1
-            if self.n_cycle % TANGENT_EVERY == 0:
-                self._tangent_column(self.k_col)
-                self.k_col = (self.k_col + 1) % 6
-        # proximal (implicit-Euler) term: the virtual C6 moves against a viscosity
-        # K_c * VIRTUAL_TAU, so x_v cannot jump from cycle to cycle when a stiff
-        # contact (the facets) engages; at rest it vanishes
+        art = self.share_centre is not None
+        x_q = x[3:] if art else x                  # the measured pose in the coordinates q
+        K_c = self.K_c[3:] if art else self.K_c
         dt = self.dt_nominal
         if t_sample is not None and self.t_prev is not None:
             dt = min(max(t_sample - self.t_prev, self.dt_nominal), 0.02)
         if t_sample is not None:
             self.t_prev = t_sample
-        P = self.K_c * VIRTUAL_TAU / dt
-        x_prev = self.x_v.copy()
+        if art:
+            c = p + R @ self.share_centre
+            if self.centre_f is None:
+                self.centre_f = c
+            else:
+                self.centre_f = self.centre_f + min(1.0, dt / self.share_tau) * (c - self.centre_f)
+        if self.q is None:
+            self.q = x_q.copy()
+            self.K_t = np.zeros((len(x_q), len(x_q)))
+            for j in range(len(x_q)):
+                self._tangent_column(j)
+        else:                                   # refresh one column every TANGENT_EVERY cycles
+            self.n_cycle += 1
+            if self.n_cycle % TANGENT_EVERY == 0:
+                self._tangent_column(self.k_col)
+                self.k_col = (self.k_col + 1) % len(x_q)
+        # proximal (implicit-Euler) term: the virtual C6 moves against a viscosity
+        # K_c * VIRTUAL_TAU, so x_v cannot jump from cycle to cycle when a stiff
+        # contact (the facets) engages; at rest it vanishes
+        P = K_c * VIRTUAL_TAU / dt
+        q_prev = self.q.copy()
+        share = np.zeros(3) if art else self.share
 
-        def resid(xv):
-            W = self.wrench_on_platform(xv)
-            return W, W + self.K_c * (x - xv) + self.share - P * (xv - x_prev)
+        def resid(q):
+            W, g = self._generalized(q)
+            return W, g + K_c * (x_q - q) + share - P * (q - q_prev)
 
-        if self._W_at is not None and self._W_at[0] is self.x_v and np.array_equal(self._W_at[1], self.load):
+        if not art and self._W_at is not None and self._W_at[0] is self.q and np.array_equal(self._W_at[1], self.load):
             # W(x_v) is known from the last accepted step (same x_v, same load): one
-            # wrench evaluation (~66 us) fewer per cycle
+            # wrench evaluation (~66 us) fewer per cycle (an articulating implant's x_v
+            # moves with the measured centre, so it has no such reuse)
             W = self.W_v
-            r = W + self.K_c * (x - self.x_v) + self.share - P * (self.x_v - x_prev)
+            r = W + K_c * (x_q - self.q) + share - P * (self.q - q_prev)
         else:
-            W, r = resid(self.x_v)
+            W, r = resid(self.q)
+        scale, limit = (RESIDUAL_SCALE[3:], STEP_LIMIT[3:]) if art else (RESIDUAL_SCALE, STEP_LIMIT)
         refreshed = False
         it = 0
         while it < NEWTON_STEPS:
             it += 1
-            step = _coupling_step(self.K_t, self.K_c, P, r)
+            step = _coupling_step(self.K_t, K_c, P, r, scale, limit)
             if step is None:
                 break
             improved = False
             for _ in range(3):                           # backtrack if the residual grows
-                W_n, r_n = resid(self.x_v + step)
-                if _residual_norm(r_n) < _residual_norm(r):
+                W_n, r_n = resid(self.q + step)
+                if _residual_norm(r_n, scale) < _residual_norm(r, scale):
                     improved = True
                     break
                 step = 0.5 * step
             if improved:
-                self.x_v, W, r = self.x_v + step, W_n, r_n
+                self.q, W, r = self.q + step, W_n, r_n
             elif not refreshed:
                 # a stale tangent (a contact engaged since): refresh it whole, try again
-                for j in range(6):
+                for j in range(len(x_q)):
                     self._tangent_column(j)
                 refreshed = True
                 it -= 1
             else:
                 # no descent even with a fresh tangent (a kink of the contact law):
                 # creep by the last, smallest step rather than freeze the virtual C6
-                self.x_v, W, r = self.x_v + step, W_n, r_n
+                self.q, W, r = self.q + step, W_n, r_n
                 break
-        if self.mode == "implant" and self.n_cycle % TANGENT_EVERY == TANGENT_EVERY // 2:
+        if self.mode == "implant" and not art and self.n_cycle % TANGENT_EVERY == TANGENT_EVERY // 2:
             # The implant, physically in the slot, carries part of the load; at rest the
             # coupling spring would carry it instead (x_v != x: the tissues evaluated
             # at the wrong pose, 3.7 deg against 2.3 deg). So the coupling also holds
@@ -466,24 +521,18 @@ class ModelNode:
             # pose: at rest W(x_v) + K_c (x - x_v) = W(x) has x_v = x, and the legs
             # exert the tissues' wrench at the measured pose, exactly; above 1/SHARE_TAU
             # the tissues still act through the soft coupling. Evaluated every
-            # TANGENT_EVERY cycles (one more wrench each time). DECISION: only on the
-            # force axes for an articulating implant: its moment share is its friction
-            # (mu |F| R ~ 0.06 Nm, so <= 0.2 deg through K_c): the share's moment is
-            # that of its forces through the implant's centre about the TCP (taking over
-            # all six axes left the rendered facets alone against the platform's
-            # rotation: it diverged in 2.5 s; masking the moments altogether left the
-            # forces' moment, 150 N x a few mm, on the coupling: 1-2 deg off).
+            # TANGENT_EVERY cycles (one more wrench each time). An articulating implant
+            # needs no share: the virtual C6 turns about its centre (above), so the
+            # implant takes every force the legs exert at once, and no moment.
             span = TANGENT_EVERY * self.dt_nominal
             if t_sample is not None and self.t_share is not None:
                 span = min(max(t_sample - self.t_share, span), 0.1)
             self.t_share = t_sample
             a = min(1.0, span / self.share_tau)
             S = -self.wrench_on_platform(x)
-            if self.share_centre is not None:          # forces through the implant's centre
-                S[3:] = cross3(R @ self.share_centre, S[:3])
             self.share += a * (S - self.share)
         self.W_v = W
-        self._W_at = (self.x_v, self.load.copy())
+        self._W_at = (self.q, self.load.copy())
         a = dt / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + dt)
         self.twist_f = self.twist_f + a * (np.asarray(twist, float) - self.twist_f)
         return self.W_v - self.D_c * self.twist_f

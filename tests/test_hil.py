@@ -418,8 +418,8 @@ def test_implant_test_report_matches_the_implanted_statics(tmp_path):
 
 
 def test_ball_and_socket_implant_at_a_hold(tmp_path):
-    """The articulating implant (forces through the ball's centre, a rendered rotational
-    damper): at the end of a 1.8 Nm hold within 0.2 deg of the implanted statics."""
+    """The articulating implant (the virtual C6 turns about the ball's centre, a rendered
+    rotational damper): at the end of a 1.8 Nm hold within 0.2 deg of the implanted statics."""
     from spinehil.implant_test import implant_test
     f = tmp_path / "hold_bs.toml"
     f.write_text(RAMP_HOLD_IMPLANT.replace('type = "elastomeric"', 'type = "ball_socket"'))
@@ -428,6 +428,20 @@ def test_ball_and_socket_implant_at_a_hold(tmp_path):
     r = next(r for r in res["instants"] if r["phase"].endswith("hold"))
     assert r["rotation_deg"]["hil"] == pytest.approx(r["rotation_deg"]["implanted_model"], abs=0.2)
     assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.15)
+
+
+@pytest.mark.parametrize("effects, tol_deg", [("none", 0.3), ("all", 0.6)])
+def test_ball_and_socket_under_a_half_hertz_cycle(effects, tol_deg):
+    """protocols/implant_ball_socket.toml (+-1.5 Nm flexion/extension with 50-150 N at
+    0.5 Hz): at both extremes within tol_deg of the implanted statics. With the share
+    low-passed at 0.1 s on the force axes (before 2026-12-16) the flexion peak was 4.0 deg
+    with the plant's effects off and 6.5 deg with them on, against 2.48 deg."""
+    from spinehil.implant_test import implant_test
+    res = implant_test("implant_ball_socket", effects=effects)
+    assert res["implant"] == "ball_socket" and len(res["instants"]) >= 2
+    for r in res["instants"]:
+        assert abs(r["rotation_deg"]["hil"] - r["rotation_deg"]["implanted_model"]) < tol_deg, r["phase"]
+        assert abs(r["rotation_deg"]["hil"]) > 1.0            # it does move
 
 
 def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):

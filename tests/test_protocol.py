@@ -10,7 +10,8 @@ from spinehil.protocol import (AXES, PROTOCOL_DIR, available_protocols, load_pro
                                platform_capability)
 
 SHIPPED = {"demo", "moroney_hil", "platform_fig5_6", "platform_fig5_8", "pure_moment_flexext",
-           "pure_moment_lateral", "pure_moment_axial", "implant_siskey", "multiaxis_equivalence"}
+           "pure_moment_lateral", "pure_moment_axial", "implant_siskey", "implant_ball_socket",
+           "multiaxis_equivalence"}
 
 # Largest rates each program may have [N/s, Nm/s], worked out by hand from the files:
 # ramps |dv|/duration, PT1 |dv|/T, sine 2 pi h f A, triangle 4 h f A.
@@ -23,6 +24,7 @@ MAX_RATE = {
     "pure_moment_lateral": (49.0 / 3.0, 3.6 / 4.0),
     "pure_moment_axial": (49.0 / 3.0, 3.6 / 4.0),
     "implant_siskey": (2 * math.pi * 2 * 0.5 * 50.0, 2 * math.pi * 0.5 * 3.0),
+    "implant_ball_socket": (2 * math.pi * 2 * 0.5 * 50.0, 2 * math.pi * 0.5 * 1.5),
     "multiaxis_equivalence": (500.0 / 10.0, 2 * math.pi * 0.1 * 8.0),
 }
 DT = 1e-3
