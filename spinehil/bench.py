@@ -151,14 +151,18 @@ def bench_control(models_by_actuator: list, names: list[str] | None = None, shor
     return out
 
 
-def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), progress: bool = True) -> dict:
-    """Each virtual-specimen and implant protocol in lockstep (every plant effect on; an
-    implant protocol with the implant its file names) with the virtual coupling's
-    stiffness K_c scaled (its damper as it is): stable if the whole protocol runs
-    without a safe state. The margin is the largest scale that stays stable (gain
-    margin >= it and < the next scale)."""
+def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), progress: bool = True,
+                    modes=("virtual", "implant", "wrench")) -> dict:
+    """Each protocol of ``modes`` in lockstep (every plant effect on) with the stiffness
+    the force loop works against scaled (the dampers as they are): in virtual and
+    implant mode the virtual coupling's K_c (an implant protocol with the implant its
+    file names), in wrench mode the specimen's K (the shaft or spring the file names;
+    thesis chapter 6: the environment's stiffness inside the force loop). Stable if the
+    whole protocol runs without a safe state. The margin is the largest scale that
+    stays stable (gain margin >= it and < the next scale)."""
     import sys
 
+    from platform_ctrl.plant import LinearSpecimen
     from spinehil import lockstep
     from spinehil.nodes import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
     from spinehil.protocol import PROTOCOL_DIR, load_protocol
@@ -167,7 +171,7 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
         names = []
         for p in sorted(PROTOCOL_DIR.glob("*.toml")):
             try:
-                if load_protocol(p.stem).mode in ("virtual", "implant"):
+                if load_protocol(p.stem).mode in modes:
                     names.append(p.stem)
             except Exception:          # the static Moroney case file is not a HIL protocol
                 continue
@@ -178,8 +182,12 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
         rows = []
         for sc in scales:
             proto = load_protocol(name)
-            ls = lockstep.build(proto)
-            ls.model.K_c = ls.model.K_c * sc
+            if proto.mode == "wrench":
+                spec = lockstep.specimen_of(proto)
+                ls = lockstep.build(proto, specimen=LinearSpecimen(spec.K * sc, spec.D, spec.name))
+            else:
+                ls = lockstep.build(proto)
+                ls.model.K_c = ls.model.K_c * sc
             ls.sup.arm()
             ls.sup.start(0.0)
             t0 = time.perf_counter()
@@ -197,7 +205,8 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
             if not stable:
                 break
         ok = [r["scale"] for r in rows if r["stable"]]
-        out["protocols"][name] = {"runs": rows, "margin": max(ok) if ok else 0.0,
+        out["protocols"][name] = {"mode": proto.mode, "scaled": "specimen K" if proto.mode == "wrench" else "K_c",
+                                  "runs": rows, "margin": max(ok) if ok else 0.0,
                                   "stable_at_default": bool(rows and rows[0]["stable"])}
     return out
 

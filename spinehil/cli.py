@@ -142,13 +142,13 @@ def cmd_bench(args) -> int:
         return _bench_loop(args)
     if args.target == "stability":
         from spinehil.bench import bench_stability
-        res = bench_stability()
+        res = bench_stability(modes=tuple(args.modes.split(",")))
         print(f"virtual coupling K_c = {res['coupling_N_per_m_Nm_per_rad']} (N/m x3, Nm/rad x3), "
               f"{res['articulating_coupling_Nm_per_rad']:g} Nm/rad for an articulating implant; lockstep, all effects")
         for name, r in res["protocols"].items():
             runs = ", ".join(f"x{x['scale']:g} {'stable' if x['stable'] else 'unstable at %.2f s' % x['ran_s']}"
                              for x in r["runs"])
-            print(f"  {name:24s} margin >= {r['margin']:g}  ({runs})")
+            print(f"  {name:24s} {r['mode']:8s} {r['scaled']:10s} margin >= {r['margin']:g}  ({runs})")
         if args.json:
             write_json(args.json, res)
             print(f"json: {args.json}")
@@ -218,14 +218,14 @@ def _bench_loop(args) -> int:
     floor = subprocess.Popen([sys.executable, "-m", "spinehil.bench", "floor", "50"],
                              stdout=subprocess.PIPE, text=True)
     res = run_hil("pure_moment_flexext", out, mode="virtual", progress=True, deadline_ms=100.0,
-                  rt_priority=args.rt)
+                  rt_priority=args.rt, router=args.router)
     try:
         floor_res = json.loads(floor.communicate(timeout=120)[0])
     except (subprocess.TimeoutExpired, ValueError):
         floor.kill()
         floor_res = None
     m = machine()
-    bench = {"machine": m, "protocol": "pure_moment_flexext", "mode": "virtual", "run": res,
+    bench = {"machine": m, "protocol": "pure_moment_flexext", "mode": "virtual", "router": args.router, "run": res,
              "latency_us_p50": res.get("latency_us_p50"), "latency_us_p99": res.get("latency_us_p99"),
              "deadline_miss_fraction": res.get("deadline_miss_fraction"),
              "rate_hz": (1e3 / res["loop_dt_ms_p50"]) if res.get("loop_dt_ms_p50") else None,
@@ -665,6 +665,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0, help="control: seed of the plant's spread and noise")
     b.add_argument("--plot", help="control: folder for target-vs-measured plots")
     b.add_argument("--rt", action="store_true", help="loop: " + RT_HELP)
+    b.add_argument("--router", action="store_true",
+                   help="loop: every process in zenoh client mode through a router process (docs/interfaces.md)")
+    b.add_argument("--modes", default="virtual,implant,wrench",
+                   help="stability: comma list of the protocol modes to run (default all three)")
     b.set_defaults(func=cmd_bench)
 
     dm = sub.add_parser("demo", help="the main job: a HIL run over Zenoh on the simulated rig (about a minute)")

@@ -54,12 +54,14 @@ def _spawn(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
 def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: str = "sim",
             replay: str | None = None, facets: str = "cylinder", progress: bool = True,
             effects: str = "all", timeout_s: float = 600.0, deadline_ms: float = 15.0,
-            implant: str | None = None, rt_priority: bool = False) -> dict:
+            implant: str | None = None, rt_priority: bool = False, router: bool = False) -> dict:
     """One run; returns the summary (also written to OUT/summary.json). ``implant``
     (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen).
     ``rt_priority``: run rig and controller under SCHED_FIFO (:data:`RT_PRIORITY`) where the
     system allows it (Linux, CAP_SYS_NICE); the others keep the normal scheduler. Without it
-    the recorder runs niced (:data:`NICE`)."""
+    the recorder runs niced (:data:`NICE`). ``router``: the processes in zenoh client mode
+    through a router process (the several-hosts configuration of docs/interfaces.md, here
+    on loopback) instead of peer to peer."""
     from spinehil.lockstep import implant_name
     from spinehil.protocol import load_protocol
     proto = load_protocol(protocol_name)
@@ -75,14 +77,20 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--rig", rig, "--key-file", str(key_file), "--connect", ep]
+    if router:
+        common += ["--zenoh-mode", "client"]
     names = ["rig", "controller", "recorder"] + (["model"] if mode in ("virtual", "implant") else [])
     rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
     alive_names = {"rig": "rig", "controller": "controller", "recorder": "recorder",
                    "model": f"model-{facets}"}
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.time()
+    if router:
+        procs["router"] = _spawn(["-m", "spinehil.realtime", "router", "--listen", ep], out / "router.log")
+        time.sleep(0.3)
     procs["supervisor"] = _spawn(["-m", "spinehil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
-                                  "--listen", ep, "--protocol", protocol_name, "--mode", mode,
+                                  *(["--zenoh-mode", "client", "--connect", ep] if router else ["--listen", ep]),
+                                  "--protocol", protocol_name, "--mode", mode,
                                   "--expect", ",".join(alive_names[n] for n in names if n != "recorder"),
                                   "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
                                   *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
@@ -173,16 +181,19 @@ def _watch(procs, rig, key, ep, proto, progress: bool, timeout_s: float, procs_l
 
 
 def _stop(procs: dict) -> None:
-    for n, p in procs.items():
-        if p.poll() is None:
-            p.terminate()
-    t = time.time()
-    for n, p in procs.items():
-        try:
-            p.wait(timeout=max(0.1, 5.0 - (time.time() - t)))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    """SIGTERM every process, the router (if any) after the others have gone."""
+    nodes = {n: p for n, p in procs.items() if n != "router"}
+    for group in (nodes, {n: p for n, p in procs.items() if n == "router"}):
+        for p in group.values():
+            if p.poll() is None:
+                p.terminate()
+        t = time.time()
+        for p in group.values():
+            try:
+                p.wait(timeout=max(0.1, 5.0 - (time.time() - t)))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def _report(log: Path) -> dict:

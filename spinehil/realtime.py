@@ -14,7 +14,9 @@ a router, docs/interfaces.md). Each process declares a liveliness token
 and every consumer checks its streams' deadlines (a stalled one).
 
 Run one by hand: ``python -m spinehil.realtime NODE --rig sim --key-file KEY
-[--protocol P] [--connect tcp/HOST:PORT] [--listen tcp/HOST:PORT]``.
+[--protocol P] [--connect tcp/HOST:PORT] [--listen tcp/HOST:PORT] [--zenoh-mode client]``;
+``python -m spinehil.realtime router --listen tcp/HOST:PORT`` is a zenoh router for
+client-mode processes on several hosts.
 """
 
 from __future__ import annotations
@@ -39,16 +41,49 @@ TAKEOVER_LEAD_S = 0.005   # [s] a taking-over rig's clock ahead of the live one 
 RING = 64           # samples a non-waking stream keeps (the newest is used)
 
 
-def session(listen: list[str] | None = None, connect: list[str] | None = None):
-    """A Zenoh session in peer mode on the given endpoints, multicast scouting off."""
+ZENOH_MODES = ("peer", "client", "router")
+
+
+def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer"):
+    """A Zenoh configuration, multicast scouting off: ``mode`` peer (the default: every
+    process meshes with the ones it connects to), client (through a router: it connects,
+    listens on nothing) or router (a :func:`route` process; docs/interfaces.md)."""
     import zenoh
+    from spinehil.errors import InputError
+    if mode not in ZENOH_MODES:
+        raise InputError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
+    if mode == "client" and not connect:
+        raise InputError("zenoh mode client: give the router's endpoint (--connect tcp/HOST:PORT)")
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(listen or ["tcp/127.0.0.1:0"]))
+    if listen and mode != "client":
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-    return zenoh.open(conf)
+    return conf
+
+
+def session(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer"):
+    """A Zenoh session (:func:`zenoh_config`); a peer given no endpoint to listen on listens on
+    a free loopback port."""
+    import zenoh
+    if mode == "peer" and not listen:
+        listen = ["tcp/127.0.0.1:0"]
+    return zenoh.open(zenoh_config(listen, connect, mode))
+
+
+def route(listen: list[str], connect: list[str] | None = None) -> int:
+    """A Zenoh router in this process until SIGTERM/SIGINT: the hub that client-mode processes
+    on other hosts connect to (``python -m spinehil.realtime router --listen tcp/0.0.0.0:7447``);
+    ``connect``: other routers (one per site). It routes every key; it runs no node."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    with session(listen, connect, "router") as s:
+        print(json.dumps({"router": str(s.zid()), "listen": listen, "connect": connect or []}), flush=True)
+        stop.wait()
+    return 0
 
 
 def read_key(path: str | None) -> bytes:
@@ -172,11 +207,14 @@ def _stop_on_signals(loop: Loop) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m spinehil.realtime")
-    ap.add_argument("node", choices=["rig", "controller", "model", "supervisor"])
+    ap.add_argument("node", choices=["rig", "controller", "model", "supervisor", "router"],
+                    help="the node to run, or a zenoh router for client-mode processes")
     ap.add_argument("--rig", default="sim", help="rig name in the key expressions")
     ap.add_argument("--key-file", help="run token file (HMAC key); absent: no authentication")
     ap.add_argument("--connect", action="append", help="zenoh endpoint(s) to connect to")
     ap.add_argument("--listen", action="append", help="zenoh endpoint(s) to listen on")
+    ap.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
+                    help="peer (default) or client: through a router given by --connect (docs/interfaces.md)")
     ap.add_argument("--protocol", help="supervisor: protocol name or file")
     ap.add_argument("--mode", choices=["virtual", "implant", "wrench"], help="supervisor/model mode")
     ap.add_argument("--facets", default="cylinder", choices=["cylinder", "hyperellipsoid"])
@@ -184,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--effects", default="all")
     ap.add_argument("--implant", choices=["elastomeric", "ball_socket"], default="elastomeric",
                     help="rig, implant mode: the model implant mounted between TCP and rack; model: "
-                         "the kind of implant in the slot (ball_socket: the implant's share on the force axes only)")
+                         "the kind of implant in the slot (ball_socket: the virtual C6 turns about the ball's centre)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
     ap.add_argument("--start-delay", type=float, default=0.5,
@@ -199,10 +237,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--deadline-ms", type=float, default=15.0,
                     help="controller: deadline of the 1 kHz sensor and wrench streams [ms]")
     a = ap.parse_args(argv)
+    if a.node == "router":
+        return route(a.listen or [f"tcp/127.0.0.1:{DEFAULT_PORT}"], a.connect)
     codec = Codec(read_key(a.key_file))
-    connect = a.connect or ([] if a.node == "supervisor" else [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
-    listen = a.listen or ([f"tcp/127.0.0.1:{DEFAULT_PORT}"] if a.node == "supervisor" else None)
-    sess = session(listen, connect)
+    client = a.zenoh_mode == "client"
+    connect = a.connect or ([] if a.node == "supervisor" and not client else [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
+    listen = a.listen or ([f"tcp/127.0.0.1:{DEFAULT_PORT}"] if a.node == "supervisor" and not client else None)
+    sess = session(listen, connect, a.zenoh_mode)
     try:
         return _run(a, sess, codec)
     finally:

@@ -763,18 +763,6 @@ def export_foxglove(recording_path: str | Path, out_path: str | Path, key: bytes
 
 # ------------------------------------------------------------------ process
 
-def _zenoh_config(connect: list[str], listen: list[str]):
-    import zenoh
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    return conf
-
-
 def recording_path(out: str | Path, rig: str) -> Path:
     """``out`` itself if it ends in .mcap, else ``out/<rig>_<UTC time>.mcap`` (never an existing file)."""
     out = Path(out)
@@ -790,7 +778,7 @@ def recording_path(out: str | Path, rig: str) -> Path:
 def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[str] | None = None,
            listen: list[str] | None = None, metadata: dict | None = None,
            flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False, stop=None,
-           queue: int = 1 << 18) -> Path:
+           queue: int = 1 << 18, zenoh_mode: str = "peer") -> Path:
     """Subscribe to ``spinehil/<rig>/**`` and record until ``stop()`` is true (or SIGTERM/SIGINT
     when run as the process).
 
@@ -801,7 +789,8 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
 
     path = recording_path(out, rig)
     meta = {"rig": rig, **(metadata or {})}
-    with zenoh.open(_zenoh_config(connect or [], listen or [])) as session:
+    from spinehil.realtime import zenoh_config
+    with zenoh.open(zenoh_config(listen, connect, zenoh_mode)) as session:
         rec = Recorder(path, meta, key=key, flush_interval=flush_interval, fsync=fsync)
         sub = session.declare_subscriber(f"spinehil/{rig}/**", zenoh.handlers.FifoChannel(queue))
         token = session.liveliness().declare_token(f"{keys(rig)['alive']}/recorder")
@@ -846,6 +835,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--key-file", help="run key file (its bytes); recorded as a fingerprint only")
     r.add_argument("--connect", nargs="*", default=["tcp/127.0.0.1:7447"], help="Zenoh endpoints to connect to")
     r.add_argument("--listen", nargs="*", default=[], help="Zenoh endpoints to listen on")
+    r.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
+                   help="peer (default) or client: through the router given by --connect")
     r.add_argument("--meta", action="append", default=[], help="run metadata KEY=VALUE (protocol, mode, model, ...)")
     r.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, help="[s], at most 0.1")
     r.add_argument("--fsync", action="store_true", help="fsync on every flush (power-loss safe)")
@@ -878,7 +869,7 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, _stop)
             signal.signal(signal.SIGINT, _stop)
             record(args.rig, args.out, key if args.key_file else None, args.connect, args.listen, _parse_meta(args.meta),
-                   args.flush_interval, args.fsync, stop=lambda: stop["now"])
+                   args.flush_interval, args.fsync, stop=lambda: stop["now"], zenoh_mode=args.zenoh_mode)
         elif args.cmd == "info":
             rec = read_recording(args.recording, key)
             print(json.dumps({"path": rec.path, "complete": rec.complete, "damage": rec.damage,

@@ -536,3 +536,53 @@ def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     ls.ctrl.on_sensors(old, ls.now)
     assert np.array_equal(ls.ctrl.pose, pose) and ls.ctrl.counters.rejected == 1
 
+
+
+SHORT_WRENCH = '''
+name = "short_wrench"
+description = "one 1 s step on a spring, for the stability bench"
+mode = "wrench"
+frame = "tcp"
+metrics = ["tracking_rms"]
+
+[specimen]
+type = "spring"
+description = "a linear spring"
+"kx [N/mm]" = 500.0
+"ky [N/mm]" = 500.0
+"kz [N/mm]" = 500.0
+"kphix [Nm/deg]" = 2.0
+"kphiy [Nm/deg]" = 2.0
+"kphiz [Nm/deg]" = 2.0
+
+[limits]
+"Fx [N]" = 60.0
+
+[[segment]]
+type = "step"
+name = "Fx"
+"Fx [N]" = -20.0
+"pt1 [s]" = 0.2
+"duration [s]" = 1.0
+'''
+
+
+def test_stability_bench_scales_the_specimen_of_a_wrench_protocol(tmp_path, monkeypatch):
+    """bench stability in wrench mode scales the specimen's stiffness (thesis chapter 6),
+    not a virtual coupling, and reports what it scaled."""
+    import platform_ctrl.plant as plant
+    from spinehil.bench import bench_stability
+    f = tmp_path / "short_wrench.toml"
+    f.write_text(SHORT_WRENCH)
+    seen = []
+    orig = plant.PlatformRig.__init__
+
+    def spy(self, g, specimen, *a, **kw):
+        seen.append(np.diag(specimen.K).copy())
+        orig(self, g, specimen, *a, **kw)
+    monkeypatch.setattr(plant.PlatformRig, "__init__", spy)
+    res = bench_stability([str(f)], scales=(1.0, 3.0), progress=False)
+    r = res["protocols"][str(f)]
+    assert r["mode"] == "wrench" and r["scaled"] == "specimen K"
+    assert [x["scale"] for x in r["runs"]] == [1.0, 3.0] and r["margin"] == 3.0
+    assert np.allclose(seen[1], 3.0 * seen[0]) and seen[0][0] == pytest.approx(500e3)

@@ -160,3 +160,37 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
                                     "state deadline missed before the start", "sensors deadline missed before the start"}
     replay = json.loads((tmp_path / "replay.log").read_text().strip().splitlines()[-1])
     assert replay["ticks"] > 1500          # it fed the controller for the last 2.5 s
+
+
+def test_processes_in_client_mode_run_through_a_router(tmp_path):
+    """The several-hosts configuration of docs/interfaces.md on loopback: a zenoh router
+    (`python -m spinehil.realtime router`) and every process in client mode connected
+    to it, none listening; the run starts, the recorder records it, and a kill of the
+    rig ends it in the safe state as in peer mode."""
+    key = tmp_path / "run.key"
+    key.write_bytes(b"0123456789abcdef")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = _spawn(["-m", "spinehil.realtime", "router", "--listen", ep], tmp_path / "router.log")
+    common = ["--key-file", str(key), "--zenoh-mode", "client", "--connect", ep]
+    time.sleep(0.5)
+    sup = _spawn(["-m", "spinehil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
+                  "--expect", "rig,controller", "--deadline-ms", "100"], tmp_path / "supervisor.log")
+    rig = _spawn(["-m", "spinehil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
+    ctrl = _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
+                  tmp_path / "controller.log")
+    rec = _spawn(["-m", "spinehil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
+    procs = [sup, rig, ctrl, rec, router]
+    try:
+        _wait_until_running(tmp_path, sup)
+        assert "running" in _state(tmp_path), _state(tmp_path)[-2000:]
+        time.sleep(1.5)
+        rig.send_signal(signal.SIGKILL)
+        sup.wait(timeout=30)
+    finally:
+        _stop_all(procs)
+    assert json.loads((tmp_path / "router.log").read_text().splitlines()[0])["listen"] == [ep]
+    report = json.loads((tmp_path / "supervisor.log").read_text().strip().splitlines()[-1])
+    assert report["state"] == "safe"
+    r = read_recording(tmp_path / "rec.mcap", b"0123456789abcdef")
+    sensors = next(v for k, v in r.messages.items() if k.endswith("/sensors"))
+    assert len(sensors) > 500 and not r.skipped
