@@ -52,7 +52,13 @@ COUPLING_STIFFNESS = np.array([20e3, 20e3, 20e3, 20.0, 20.0, 20.0])
 # plant's effects off a 1.9 Hz rocking grew from 1 to 7 deg in 10 s; an unfiltered
 # damper at 0.3 settled that but destabilised the loop with the effects on (at 0.7 a
 # 13 Hz oscillation grew in 0.1 s); band-limited it does neither (docs/hil.md).
+# DECISION (2026-12-16): 0.3 of critical for the stiffness the platform meets (the
+# tissues' tangent in series with K_c: coupling_damper), not for K_c alone: where the
+# tissues are nearly free (a ball and socket's lateral bending: 4.5 deg at 0.1 Nm) a
+# damper sized for K_c dominated the motion, which lagged the load by 60 deg at 0.5 Hz
+# and reached 0.1-2 deg of 7.4 deg at its extremes (docs/hil.md).
 COUPLING_DAMPING_RATIO = 0.3
+PLATFORM_INERTIA = np.array([5.0] * 3 + [0.03] * 3)   # [kg, kg m^2] the damper's mass and inertia
 DAMPER_CUTOFF_HZ = 5.0
 NEWTON_STEPS = 1          # at most, per cycle on the coupled virtual C6 (warm-started)
 VIRTUAL_TAU = 0.005       # [s] time constant of the virtual C6 against the coupling
@@ -312,6 +318,22 @@ def _coupling_step(K_t: np.ndarray, K_c: np.ndarray, P: np.ndarray, r: np.ndarra
     return _coupling_newton(K_t, K_c, P, r, limit)
 
 
+def coupling_damper(K_t: np.ndarray, K_c: np.ndarray, m: np.ndarray, zeta: float) -> np.ndarray:
+    """The rendered damper D [Ns/m, Nms/rad; n x n] at damping ratio ``zeta`` for the
+    stiffness the platform meets through the coupling: the tissues' tangent K_t (n x n,
+    its symmetric part, negative directions clipped) in series with the coupling's
+    diagonal K_c, K_s = K_t (K_t + K_c)^-1 K_c, against the diagonal mass/inertia m
+    [kg, kg m^2]: D = 2 zeta M^1/2 sqrt(M^-1/2 K_s M^-1/2) M^1/2, so each mode of the
+    platform on the rendered tissues is damped at zeta, a stiff one (facets engaged)
+    as much as K_c allows and a free one (a joint's neutral zone) hardly at all.
+    DECISION (2026-12-16), where the thesis renders no tissue dynamics."""
+    Kt = 0.5 * (K_t + K_t.T)
+    Ks = Kt @ np.linalg.solve(Kt + np.diag(K_c), np.diag(K_c))
+    sm = np.sqrt(m)
+    lam, V = np.linalg.eigh(0.5 * (Ks + Ks.T) / np.outer(sm, sm))
+    return 2 * zeta * sm[:, None] * ((V * np.sqrt(np.maximum(lam, 0.0))) @ V.T) * sm[None, :]
+
+
 class ModelNode:
     """The C5-C6 model as a node: measured TCP pose and twist -> target wrench of the legs.
 
@@ -340,7 +362,10 @@ class ModelNode:
         self.R_0K5, self.p_0K5 = T_0K5
         k_c = COUPLING_STIFFNESS if coupling is None else np.asarray(coupling, float)
         self.K_c = k_c.copy()
-        self.D_c = 2 * COUPLING_DAMPING_RATIO * np.sqrt(k_c * np.array([5.0] * 3 + [0.03] * 3))
+        self.m_q = PLATFORM_INERTIA.copy()   # the platform's mass and inertia on the coordinates q
+        self.zeta = COUPLING_DAMPING_RATIO
+        self.D_q = None                # the rendered damper on q (coupling_damper)
+        self._D_stale = True
         self.q = None                  # the virtual C6's coordinates (see _x_v)
         self.twist_f = np.zeros(6)     # the twist, low-passed at DAMPER_CUTOFF_HZ (the damper's input)
         self.dt_nominal = 1e-3         # [s] the pose period
@@ -363,18 +388,18 @@ class ModelNode:
             # DECISION: a ball and socket has no rotational stiffness of its own and little
             # damping, so the platform's rotation about the ball is held by the rendered
             # tissues alone: with the 3 ms hose delay it oscillated (~5 Hz) until a limit
-            # tripped. A rendered rotational damper (0.3 of critical against the coupling
-            # and the platform's inertia; none on translations, which the ball holds) cures
-            # that; at 0.1 it already ran. (In virtual mode a damper at 0.7 destabilised.)
+            # tripped. The rendered damper (coupling_damper, 0.3 of critical; on the
+            # rotations only: the ball holds the translations) cures that.
             # DECISION (2026-12-16): the coupling's rotations 6x stiffer than in virtual
             # mode (ARTICULATING_COUPLING_NM_PER_RAD): the platform's rotation sees the
             # tissues in series with it, and the muscles' hysteresis acts through that
-            # series stiffness (0.5 Hz flexion peak of the TCP over 3 cycles, every effect
-            # on: 3.73 / 3.44 / 3.13 / 2.79 deg at 20 / 60 / 120 / 240 Nm/rad against
-            # 2.48 deg from the statics; at 480 Nm/rad a limit tripped: gain margin 2-4).
+            # series stiffness (TCP flexion / extension peaks over cycles 2-3 of
+            # implant_ball_socket, every effect on: 3.78 / -1.56, 3.57 / -1.62, 3.22 /
+            # -1.86 deg at 60 / 120 / 240 Nm/rad; at 480 Nm/rad a limit tripped).
             if coupling is None:
                 self.K_c[3:] = ARTICULATING_COUPLING_NM_PER_RAD
-            self.D_c = np.r_[np.zeros(3), 2 * ARTICULATING_DAMPING_RATIO * np.sqrt(self.K_c[3:] * 0.03)]
+            self.m_q = PLATFORM_INERTIA[3:].copy()
+            self.zeta = ARTICULATING_DAMPING_RATIO
 
     def on_state(self, payload: bytes, now: float) -> list:
         msg = _decode(self.codec, payload, "state", self.counters)
@@ -414,6 +439,7 @@ class ModelNode:
         d = np.zeros(len(self.q))
         d[j] = h
         self.K_t[:, j] = -(self._generalized(self.q + d)[1] - self._generalized(self.q - d)[1]) / (2 * h)
+        self._D_stale = True
 
     def target(self, pose: np.ndarray, twist: np.ndarray, t_sample: float | None = None) -> np.ndarray:
         """The legs' target wrench at the TCP, K0 axes [N, Nm] through the virtual coupling.
@@ -425,14 +451,15 @@ class ModelNode:
 
         The segment is far stiffer (up to ~800 N/mm) than a pneumatic force loop
         can render against a 5 kg platform, so the tissues act through a virtual
-        coupling (Colgate's: a spring-damper K_c, D_c between the measured TCP and
+        coupling (Colgate's: a spring K_c between the measured TCP and
         a quasi-static virtual C6 x_v): W(x_v) + K_c (x - x_v) = 0, one Newton step
         per cycle with the tangent of W refreshed one column every 4 cycles, and the
-        legs exert W(x_v) - D_c twist_f (D_c at 0.3 of critical against K_c and the
-        platform's mass and inertia, on the twist low-passed at 5 Hz: unfiltered, through
-        the lagging force loop, a damper destabilised it). At rest x = x_v and the
-        twist is zero, so static poses and loads are the segment's exactly; the
-        coupling only softens the dynamics.
+        legs exert W(x_v) - D twist_f: a damper on the twist low-passed at 5 Hz
+        (unfiltered, through the lagging force loop, it destabilised the loop), at 0.3
+        of critical for the stiffness the platform meets, the tissues' tangent in
+        series with K_c, against its mass and inertia (:func:`coupling_damper`). At
+        rest x = x_v and the twist is zero, so static poses and loads are the
+        segment's exactly; the coupling only softens the dynamics.
 
         Implant mode: the coupling also holds the implant's share (see below). For an
         articulating implant (``share_axes`` ``forces``) the virtual C6 is not free in
@@ -535,7 +562,15 @@ class ModelNode:
         self._W_at = (self.q, self.load.copy())
         a = dt / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + dt)
         self.twist_f = self.twist_f + a * (np.asarray(twist, float) - self.twist_f)
-        return self.W_v - self.D_c * self.twist_f
+        if self._D_stale:
+            self.D_q = coupling_damper(self.K_t, K_c, self.m_q, self.zeta)
+            self._D_stale = False
+        out = self.W_v.copy()
+        if art:
+            out[3:] -= self.D_q @ self.twist_f[3:]
+        else:
+            out -= self.D_q @ self.twist_f
+        return out
 
     def on_pose(self, payload: bytes, now: float) -> list:
         msg = _decode(self.codec, payload, "pose", self.counters)
