@@ -595,3 +595,21 @@ def test_stability_bench_scales_the_specimen_of_a_wrench_protocol(tmp_path, monk
     assert r["mode"] == "wrench" and r["scaled"] == "specimen K"
     assert [x["scale"] for x in r["runs"]] == [1.0, 3.0] and r["margin"] == 3.0
     assert np.allclose(seen[1], 3.0 * seen[0]) and seen[0][0] == pytest.approx(500e3)
+
+
+def test_coupling_damper_damps_each_mode_at_its_own_stiffness():
+    """nodes.coupling_damper: 0.3 of critical for the tissues' tangent in series with the
+    coupling, a full matrix: a stiff specimen gets the coupling's damper, a free direction
+    (a joint's neutral zone, here an oblique one) none, and every mode its damping ratio."""
+    from spinehil.nodes import coupling_damper
+    K_c, m = np.array([60.0, 60.0, 60.0]), np.array([0.03] * 3)
+    D = coupling_damper(np.eye(3) * 1e6, K_c, m, 0.3)
+    assert np.allclose(D, np.diag(2 * 0.3 * np.sqrt(K_c * m)), rtol=1e-4)
+    v = np.array([1.0, 0.0, 1.0]) / np.sqrt(2)            # free: bending with coupled rotation
+    K_t = 40.0 * (np.eye(3) - np.outer(v, v))
+    D = coupling_damper(K_t, K_c, m, 0.3)
+    assert np.allclose(D @ v, 0.0, atol=1e-6) and np.allclose(D, D.T)      # vs entries ~0.25
+    k_s = 40.0 * 60.0 / 100.0                              # a stiff direction: series stiffness
+    u = np.array([0.0, 1.0, 0.0])
+    assert u @ D @ u == pytest.approx(2 * 0.3 * np.sqrt(k_s * 0.03), rel=1e-9)
+    assert np.allclose(coupling_damper(np.zeros((3, 3)), K_c, m, 0.3), 0.0)
