@@ -379,6 +379,7 @@ class ModelNode:
         self.share = np.zeros(6)       # implant mode: what the implant carries (N, Nm at the TCP, K0)
         self.share_tau = SHARE_TAU
         self.centre_f = None           # articulating implant: its centre [m, K0], low-passed
+        self._centre_span = 0.0        # [s] since centre_f was last moved
         if share_axes not in SHARE_AXES:
             raise InputError(f"model node: share_axes {share_axes!r}: expected one of {', '.join(SHARE_AXES)}")
         if share_axes == "forces" and share_centre is None:
@@ -415,7 +416,8 @@ class ModelNode:
     def _x_v(self, q: np.ndarray) -> np.ndarray:
         """The virtual C6's TCP displacement x_v [m, rad] for its coordinates q: x_v itself, or
         (articulating implant) the rotation vector [rad, K0] of a virtual C6 turned about the
-        implant's centre, at ``centre_f`` [m, K0]: where it is measured, low-passed (SHARE_TAU).
+        implant's centre, at ``centre_f`` [m, K0]: where it is measured, low-passed (SHARE_TAU,
+        moved every TANGENT_EVERY cycles with the tangent, so W(x_v) can be reused between).
         DECISION: low-passed, not as measured: the virtual translation as measured renders the
         facets' stiffness straight against the stiff ball (10 kN/mm), and the target rang at
         ~170 Hz (the 3 ms hose delay) with the legs off their targets by 18 N, 0.7 Nm."""
@@ -428,10 +430,14 @@ class ModelNode:
         """(W(x_v), g): the wrench on the platform at x_v [N, Nm at the TCP, K0] and its
         generalized force on q: W itself, or its moment about the implant's centre [Nm]."""
         W = self.wrench_on_platform(self._x_v(q))
+        return W, self._g_of(q, W)
+
+    def _g_of(self, q: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """The generalized force on q of the wrench W at x_v(q) (see :meth:`_generalized`)."""
         if self.share_centre is None:
-            return W, W
+            return W
         R_v = ks._exp_so3(np.ascontiguousarray(q))
-        return W, W[3:] - cross3(R_v @ self.share_centre, W[:3])
+        return W[3:] - cross3(R_v @ self.share_centre, W[:3])
 
     def _tangent_column(self, j: int) -> None:
         """Column j of K_t = -dg/dq at the virtual C6 (central differences)."""
@@ -477,13 +483,10 @@ class ModelNode:
             dt = min(max(t_sample - self.t_prev, self.dt_nominal), 0.02)
         if t_sample is not None:
             self.t_prev = t_sample
-        if art:
-            c = p + R @ self.share_centre
-            if self.centre_f is None:
-                self.centre_f = c
-            else:
-                self.centre_f = self.centre_f + min(1.0, dt / self.share_tau) * (c - self.centre_f)
+        self._centre_span += dt
         if self.q is None:
+            if art:
+                self.centre_f = p + R @ self.share_centre
             self.q = x_q.copy()
             self.K_t = np.zeros((len(x_q), len(x_q)))
             for j in range(len(x_q)):
@@ -491,6 +494,10 @@ class ModelNode:
         else:                                   # refresh one column every TANGENT_EVERY cycles
             self.n_cycle += 1
             if self.n_cycle % TANGENT_EVERY == 0:
+                if art:                         # the centre, low-passed, moves with the tangent
+                    a_c = min(1.0, self._centre_span / self.share_tau)
+                    self.centre_f = self.centre_f + a_c * (p + R @ self.share_centre - self.centre_f)
+                    self._centre_span = 0.0
                 self._tangent_column(self.k_col)
                 self.k_col = (self.k_col + 1) % len(x_q)
         # proximal (implicit-Euler) term: the virtual C6 moves against a viscosity
@@ -504,12 +511,12 @@ class ModelNode:
             W, g = self._generalized(q)
             return W, g + K_c * (x_q - q) + share - P * (q - q_prev)
 
-        if not art and self._W_at is not None and self._W_at[0] is self.q and np.array_equal(self._W_at[1], self.load):
-            # W(x_v) is known from the last accepted step (same x_v, same load): one
-            # wrench evaluation (~66 us) fewer per cycle (an articulating implant's x_v
-            # moves with the measured centre, so it has no such reuse)
+        if (self._W_at is not None and self._W_at[0] is self.q and self._W_at[2] is self.centre_f
+                and np.array_equal(self._W_at[1], self.load)):
+            # W(x_v) is known from the last accepted step (same x_v, same load, same
+            # centre): one wrench evaluation (~66 us) fewer per cycle
             W = self.W_v
-            r = W + K_c * (x_q - self.q) + share - P * (self.q - q_prev)
+            r = self._g_of(self.q, W) + K_c * (x_q - self.q) + share - P * (self.q - q_prev)
         else:
             W, r = resid(self.q)
         scale, limit = (RESIDUAL_SCALE[3:], STEP_LIMIT[3:]) if art else (RESIDUAL_SCALE, STEP_LIMIT)
@@ -559,7 +566,7 @@ class ModelNode:
             S = -self.wrench_on_platform(x)
             self.share += a * (S - self.share)
         self.W_v = W
-        self._W_at = (self.q, self.load.copy())
+        self._W_at = (self.q, self.load.copy(), self.centre_f)
         a = dt / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + dt)
         self.twist_f = self.twist_f + a * (np.asarray(twist, float) - self.twist_f)
         if self._D_stale:
