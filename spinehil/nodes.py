@@ -327,10 +327,12 @@ def coupling_damper(K_t: np.ndarray, K_c: np.ndarray, m: np.ndarray, zeta: float
     platform on the rendered tissues is damped at zeta, a stiff one (facets engaged)
     as much as K_c allows and a free one (a joint's neutral zone) hardly at all.
     DECISION (2026-12-16), where the thesis renders no tissue dynamics."""
-    Kt = 0.5 * (K_t + K_t.T)
-    Ks = Kt @ np.linalg.solve(Kt + np.diag(K_c), np.diag(K_c))
     sm = np.sqrt(m)
-    lam, V = np.linalg.eigh(0.5 * (Ks + Ks.T) / np.outer(sm, sm))
+    lam, V = np.linalg.eigh(0.5 * (K_t + K_t.T) / np.outer(sm, sm))   # mass-normalised
+    Kt = (V * np.maximum(lam, 0.0)) @ V.T                              # its stiff directions
+    kc = np.diag(K_c / m)
+    Ks = Kt @ np.linalg.solve(Kt + kc, kc)                             # Kt + kc: positive definite
+    lam, V = np.linalg.eigh(0.5 * (Ks + Ks.T))
     return 2 * zeta * sm[:, None] * ((V * np.sqrt(np.maximum(lam, 0.0))) @ V.T) * sm[None, :]
 
 
@@ -375,7 +377,7 @@ class ModelNode:
         self.k_col = 0
         self.n_cycle = 0
         self.W_v = np.zeros(6)
-        self._W_at = None              # (x_v, load) at which W_v was evaluated
+        self._W_at = None              # (q, load, centre_f) at which W_v was evaluated
         self.share = np.zeros(6)       # implant mode: what the implant carries (N, Nm at the TCP, K0)
         self.share_tau = SHARE_TAU
         self.centre_f = None           # articulating implant: its centre [m, K0], low-passed
