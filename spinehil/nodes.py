@@ -69,7 +69,7 @@ SHARE_AXES = ("all", "forces")
 ARTICULATING_DAMPING_RATIO = 0.3
 # ... and the coupling's rotational stiffness [Nm/rad] (the translations have none: the
 # virtual C6 turns about the implant's centre). DECISION (2026-12-16): see ModelNode.
-ARTICULATING_COUPLING_NM_PER_RAD = 90.0
+ARTICULATING_COUPLING_NM_PER_RAD = 40.0
 # Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
 # good sample (15 ms + one cycle), issue 5.
 DEADLINE_S = 0.015
@@ -393,13 +393,14 @@ class ModelNode:
             # tissues alone: with the 3 ms hose delay it oscillated (~5 Hz) until a limit
             # tripped. The rendered damper (coupling_damper, 0.3 of critical; on the
             # rotations only: the ball holds the translations) cures that.
-            # DECISION (2026-12-16): the coupling's rotations 4.5x stiffer than in virtual
+            # DECISION (2026-12-16): the coupling's rotations 2x stiffer than in virtual
             # mode (ARTICULATING_COUPLING_NM_PER_RAD): the platform's rotation sees the
             # tissues in series with it, and the muscles' hysteresis acts through that
-            # series stiffness (implant_ball_socket's flexion, every effect on: 3.49 /
-            # 3.10 / 2.78 deg at 60 / 90 / 120 Nm/rad against 2.48 deg from the statics);
-            # 90, not 120: at 240 Nm/rad the run trips a limit, so 120 would leave a gain
-            # margin under 2 (bench stability: 90 -> 2, as the virtual protocols).
+            # series stiffness (implant_ball_socket's flexion in lockstep, every effect
+            # on: 3.77 / 3.49 / 3.10 / 2.78 deg at 40 / 60 / 90 / 120 Nm/rad against 2.48
+            # deg). 40, not stiffer: over Zenoh (the target 2-5 ms old, some poses
+            # unanswered) 90 Nm/rad tripped in 2 runs of 3, 40 in none of 3; in lockstep
+            # with the target held 3 ms and 30 % of the poses dropped, 60 trips, 40 runs.
             if coupling is None:
                 self.K_c[3:] = ARTICULATING_COUPLING_NM_PER_RAD
             self.m_q = PLATFORM_INERTIA[3:].copy()

@@ -305,6 +305,18 @@ def _warm_up_controller(g, codec: Codec, models) -> None:
         ctrl.control(k * 1e-3)
 
 
+def _warm_up_model(make_node) -> None:
+    """Answer a few neutral poses with a throwaway model node (``make_node()``, built as the
+    real one) before the process declares itself alive: the first call compiles or loads
+    the numba kernels of the tissues and the coupling (seconds after an edit of the
+    source), which mid-run stalled the model for 5.8 s and tripped the wrench deadline."""
+    node = make_node()
+    for k in range(2 * 4 * 6 + 2):           # every tangent column refreshed at least once
+        # a pose off neutral, moving: the coupling takes Newton steps (compiled on first use)
+        pose = np.concatenate([node.g.p_EE0, [0.0, 0.01 * (k % 2), 0.0]])
+        node.target(pose, np.zeros(6), k * 1e-3)
+
+
 def realtime_priority(priority: int) -> int | None:
     """Put the calling thread (the node's loop) under SCHED_FIFO at ``priority``; None
     where the system refuses (no CAP_SYS_NICE, not Linux).
@@ -380,7 +392,10 @@ def _run(a, sess, codec: Codec) -> int:
         tissues = Segment(facets=a.facets) if mode == "virtual" else Segment(facets=a.facets, disc=False)
         from spinehil.lockstep import share_axes_of
         axes, centre = share_axes_of(a.implant)
-        node = nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=axes, share_centre=centre)
+        def make_node():
+            return nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=axes, share_centre=centre)
+        _warm_up_model(make_node)
+        node = make_node()
         node.takeover = a.takeover
         loop = Loop(sess, a.rig, f"model-{a.facets}", {"pose": node.on_pose, "state": node.on_state},
                     ["wrench"], wake=("pose",))

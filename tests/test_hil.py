@@ -431,9 +431,10 @@ def test_ball_and_socket_implant_at_a_hold(tmp_path):
 
 
 # largest |HIL - implanted statics| [deg] at the extremes, per (effects, moment axis); measured
-# 2026-12-16: 0.39 / 0.81 with the effects off, 0.62 / 0.16 with them on (the extension extreme moves
-# by ~0.3 deg with small changes of the coupling: a dynamic, not a static, difference)
-BALL_SOCKET_TOL_DEG = {("none", "My"): 0.8, ("none", "Mx"): 1.2, ("all", "My"): 0.8, ("all", "Mx"): 0.5}
+# 2026-12-16 (K_c,rot 40 Nm/rad): 0.40 / 0.90 with the effects off, 1.29 / 0.97 with them on (the
+# muscles' hysteresis through the soft rotational coupling; the extension extreme also moves by ~0.3
+# deg with small changes of the coupling: a dynamic, not a static, difference)
+BALL_SOCKET_TOL_DEG = {("none", "My"): 0.8, ("none", "Mx"): 1.3, ("all", "My"): 1.6, ("all", "Mx"): 1.3}
 
 
 @pytest.mark.parametrize("effects", ["none", "all"])

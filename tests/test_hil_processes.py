@@ -194,3 +194,15 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
     r = read_recording(tmp_path / "rec.mcap", b"0123456789abcdef")
     sensors = next(v for k, v in r.messages.items() if k.endswith("/sensors"))
     assert len(sensors) > 500 and not r.skipped
+
+
+def test_the_ball_and_socket_implant_test_runs_over_zenoh(tmp_path):
+    """implant mode with the articulating coupling as processes (rig, controller, model,
+    supervisor, recorder): the whole ball-and-socket protocol without a safe state. Its
+    rotational coupling at 90 Nm/rad passed lockstep but tripped over Zenoh, where the
+    target is 2-5 ms old and some poses go unanswered; the model compiling at its first
+    pose (5.8 s) tripped the wrench deadline before the warm-up."""
+    from spinehil.hil import run_hil
+    res = run_hil("implant_ball_socket", tmp_path / "run", progress=False, deadline_ms=100.0)
+    assert res["safe_state"] is False, res["processes"]
+    assert res["force_rms_error_N"] < 10.0
