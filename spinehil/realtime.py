@@ -306,7 +306,7 @@ def _warm_up_controller(g, codec: Codec, models) -> None:
 
 
 def _warm_up_model(make_node) -> None:
-    """Answer a few neutral poses with a throwaway model node (``make_node()``, built as the
+    """Answer a few poses near neutral with a throwaway model node (``make_node()``, built as the
     real one) before the process declares itself alive: the first call compiles or loads
     the numba kernels of the tissues and the coupling (seconds after an edit of the
     source), which mid-run stalled the model for 5.8 s and tripped the wrench deadline."""
