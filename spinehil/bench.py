@@ -154,10 +154,11 @@ def bench_control(models_by_actuator: list, names: list[str] | None = None, shor
 def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), progress: bool = True,
                     modes=("virtual", "implant", "wrench")) -> dict:
     """Each protocol of ``modes`` in lockstep (every plant effect on) with the stiffness
-    the force loop works against scaled (the dampers as they are): in virtual and
-    implant mode the virtual coupling's K_c (an implant protocol with the implant its
-    file names), in wrench mode the specimen's K (the shaft or spring the file names;
-    thesis chapter 6: the environment's stiffness inside the force loop). Stable if the
+    the force loop works against scaled: in virtual and implant mode the virtual
+    coupling's K_c (an implant protocol with the implant its file names; the rendered
+    damper, sized for the series stiffness, scales with it), in wrench mode the
+    specimen's K, its damper as it is (the shaft or spring the file names; thesis
+    chapter 6: the environment's stiffness inside the force loop). Stable if the
     whole protocol runs without a safe state. The margin is the largest scale that
     stays stable (gain margin >= it and < the next scale)."""
     import sys
@@ -167,6 +168,11 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
     from spinehil.nodes import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
     from spinehil.protocol import PROTOCOL_DIR, load_protocol
 
+    from spinehil.errors import InputError
+    from spinehil.messages import MODES
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise InputError(f"bench stability: mode(s) {', '.join(map(repr, bad))}: expected {', '.join(MODES)}")
     if names is None:
         names = []
         for p in sorted(PROTOCOL_DIR.glob("*.toml")):

@@ -99,18 +99,16 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     sums: dict[int, np.ndarray] = {}
 
     def tap(l):
-        if l.k in window:
-            c = l.ctrl
-            R, p = ks.pose_matrix(c.pose)
-            F_tcp = ks.wrench_of_leg_forces(c.g, R, p, c.meas["Q"]) - c.weight_wrench()
-            R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
-            F6, M6 = R.T @ F_tcp[:3], R.T @ F_tcp[3:]
-            w5 = np.concatenate([F6, M6 - np.cross(p65, F6)])      # implant on C5, about K5
-            k = window[l.k]
-            sums[k] = sums.get(k, 0.0) + w5 / n_avg
-        if l.k in todo:
-            c = l.ctrl
-            R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
+        if l.k not in window:
+            return
+        c = l.ctrl
+        R, p = ks.pose_matrix(c.pose)
+        F_tcp = ks.wrench_of_leg_forces(c.g, R, p, c.meas["Q"]) - c.weight_wrench()
+        R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
+        F6, M6 = R.T @ F_tcp[:3], R.T @ F_tcp[3:]
+        w5 = np.concatenate([F6, M6 - np.cross(p65, F6)])          # implant on C5, about K5
+        sums[window[l.k]] = sums.get(window[l.k], 0.0) + w5 / n_avg
+        if l.k in todo:                                            # the window's last sample
             samples[l.k] = {"load": l.model.load.copy(), "motion": _motion(R65, p65, R_ref, p_ref),
                             "implant_wrench": sums[l.k], "fault": c.guard.reason}
             if progress:
