@@ -26,9 +26,10 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from spinehil.errors import ParameterError
-from spinehil.files import write_text
-from spinehil.units import split_key, to_si
+from platform_ctrl import IDENTIFIED_DIR
+from spinehil.core.errors import ParameterError
+from spinehil.core.files import write_text
+from spinehil.core.units import split_key, to_si
 
 GAMMA = 1.26
 S_SCALE_M = 0.02      # the polynomials use s / 20 mm and p / 5 bar (conditioning)
@@ -351,7 +352,7 @@ class ActuatorModel:
     @classmethod
     def load(cls, path: str | Path) -> "ActuatorModel":
         """Read a file written by :meth:`save`; errors name the file and the key."""
-        from spinehil.paramfile import load_toml
+        from spinehil.core.paramfile import load_toml
         path = Path(path)
         where = str(path)
         tree = load_toml(path)
@@ -399,3 +400,14 @@ class ActuatorModel:
                    get("volume", "V0", "volume"), u, k, l,
                    (get("force_polynomial", "p_min", "pressure"), get("force_polynomial", "p_max", "pressure")),
                    p_min_table=p_min_table)
+
+
+def load_identified(folder: str | Path | None = None) -> list[ActuatorModel]:
+    """The six identified actuator models DIR/actuator_{1..6}.toml (``spinehil identify``);
+    default the shipped set identified on the simulated rig (``platform_ctrl/params/identified``)."""
+    base = Path(folder) if folder else IDENTIFIED_DIR
+    missing = [i for i in range(1, 7) if not (base / f"actuator_{i}.toml").exists()]
+    if missing:
+        raise ParameterError(f"{base}: no identified model for actuator(s) {missing}; "
+                             f"run `spinehil identify --all --out {base}` first")
+    return [ActuatorModel.load(base / f"actuator_{i}.toml") for i in range(1, 7)]

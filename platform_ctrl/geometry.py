@@ -19,10 +19,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from spinehil.errors import ParameterError
-from spinehil.paramfile import read_tables
+from platform_ctrl import params_path
+from spinehil.core.errors import ParameterError
+from spinehil.core.paramfile import read_tables
 
-PARAMS_DIR = Path(__file__).parent / "params"
 DEFAULT_SET = "hexaspine_2010"
 WRENCH_KEYS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 POSE_KEYS = ("x", "y", "z", "phix", "phiy", "phiz")
@@ -126,7 +126,7 @@ def load_platform(name_or_path: str | Path = DEFAULT_SET, layout: str | None = N
     """
     path = Path(name_or_path)
     if not path.suffix:
-        path = PARAMS_DIR / f"{name_or_path}.toml"
+        path = params_path(str(name_or_path))
     v = read_tables(path, _SCHEMA, overrides)
     layouts = {sec.split(".", 1)[1]: (t["alpha_A"], t["alpha_B"])
                for sec, t in v.items() if sec.startswith("layouts.")}

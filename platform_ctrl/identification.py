@@ -16,7 +16,7 @@ records into the controller's :class:`~platform_ctrl.actuator_model.ActuatorMode
   u (:func:`fit_step_tables`).
 
 The analysis reads channels only (``t``, ``u{i}``, ``p{i}``, ``s{i}``,
-``Q{i}``; see :mod:`spinehil.channels`): simulated records and measured CSV
+``Q{i}``; see :mod:`spinehil.core.channels`): simulated records and measured CSV
 files go through the same code. Nothing here reads the truth plant's
 parameters except :func:`truth_comparison`, which is for the report.
 
@@ -33,11 +33,11 @@ from typing import Callable
 
 import numpy as np
 
+from platform_ctrl import data_path
 from platform_ctrl.actuator_model import S_SCALE_M, ActuatorModel, ForcePolynomial, _design
-from spinehil.channels import read_csv, write_csv
-from spinehil.errors import InputError
+from spinehil.core.channels import read_csv, write_csv
+from spinehil.core.errors import InputError
 
-DATA_DIR = Path(__file__).parent / "data"
 
 # ------------------------------------------------------------------ protocols (Tables 4.1, 4.3)
 SAMPLE_TIME_S = 1e-3                       # thesis: 1 ms sampling
@@ -145,7 +145,7 @@ def psf_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.0,
     region is measured and rejected afterwards (:func:`linear_branch`).
 
     Returns channels ``t`` [s], ``u{i}`` [V], ``p{i}`` [Pa], ``s{i}`` [m],
-    ``Q{i}`` [N]; with ``csv_path`` also writes them (:func:`spinehil.channels.write_csv`).
+    ``Q{i}`` [N]; with ``csv_path`` also writes them (:func:`spinehil.core.channels.write_csv`).
     """
     strokes = stroke_grid() if strokes_m is None else np.asarray(strokes_m, float)
     steps = round(_check_positive("hold_s", hold_s) / SAMPLE_TIME_S)
@@ -216,7 +216,7 @@ MIN_SAMPLES = 50
 
 
 def actuator_record(data, i: int, channels: str = "tpsQ") -> dict[str, np.ndarray]:
-    """Channels of actuator i (1..6) from a record (dict or :class:`~spinehil.channels.Channels`),
+    """Channels of actuator i (1..6) from a record (dict or :class:`~spinehil.core.channels.Channels`),
     checked: present, finite, equally long, time increasing, at least 50 samples."""
     where = getattr(data, "source", "") or "record"
     out = {}
@@ -689,7 +689,7 @@ def identify(psf_data, steps_data, i: int = 1, name: str | None = None, **option
 
 def table_4_2() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The thesis's measured force over pressure at s = -8 mm: (s [m], p [Pa], Q [N])."""
-    c = read_csv(DATA_DIR / "table_4_2.csv")
+    c = read_csv(data_path("table_4_2.csv"))
     return c["s1"], c["p1"], c["Q1"]
 
 

@@ -16,8 +16,8 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl.geometry import PlatformGeometry
-from spinehil.errors import InputError, SolverError
-from vertebra_model.kernels import bryant_angles, cross
+from spinehil.core.errors import InputError, SolverError
+from spinehil.core.spatial import bryant_angles, bryant_matrix, cross, so3_exp
 
 FK_TOL_M = 1e-12
 # Leg lengths beyond the strokes by more than this are refused (sensor tolerance) [m].
@@ -78,17 +78,6 @@ def leg_forces_kernel(R, p, a, b, h_EE, w):
 
 
 @njit(cache=True)
-def _exp_so3(w):
-    """Rotation matrix of the rotation vector w (Rodrigues)."""
-    th = math.sqrt(w @ w)
-    K = np.zeros((3, 3))
-    K[0, 1], K[0, 2], K[1, 0], K[1, 2], K[2, 0], K[2, 1] = -w[2], w[1], w[2], -w[0], -w[1], w[0]
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * (K @ K)
-
-
-@njit(cache=True)
 def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
     """Newton on SE(3): t = J_EE (rho_meas - rho(X)), p += v, R = exp(omega) R.
 
@@ -116,7 +105,7 @@ def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
             break
         t = np.linalg.solve(Jinv, r)
         p = p + t[:3]
-        R = _exp_so3(t[3:]) @ R
+        R = so3_exp(t[3:]) @ R
     return R, p, -1, res, 0.0, 0.0, np.zeros((6, 6))
 
 
@@ -124,7 +113,6 @@ def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
 
 def pose_matrix(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(x, y, z [m], phix, phiy, phiz [rad]) -> (R, p); R = Rx Ry Rz (thesis 5.1)."""
-    from vertebra_model.parameters import bryant_matrix
     pose = np.asarray(pose, dtype=float)
     return bryant_matrix(pose[3:]), pose[:3].copy()
 

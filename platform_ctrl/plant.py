@@ -34,14 +34,14 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from platform_ctrl import muscle as mu
+from platform_ctrl import muscle as mu, params_path
 from platform_ctrl import pneumatics as pn
-from platform_ctrl.kinetostatics import _exp_so3, _legs
-from spinehil.errors import InputError
-from spinehil.paramfile import read_tables
+from platform_ctrl.kinetostatics import _legs
+from spinehil.core.spatial import so3_exp, so3_log
+from spinehil.core.errors import InputError
+from spinehil.core.paramfile import read_tables
 
-PARAMS_DIR = Path(__file__).parent / "params"
-DEFAULT_TRUTH = PARAMS_DIR / "actuator_truth.toml"
+DEFAULT_TRUTH = params_path("actuator_truth")
 
 TRUTH_SCHEMA = {
     "muscle": {"A_minus20": "area", "A_0": "area", "A_plus20": "area",
@@ -244,16 +244,6 @@ def advance_testbed(P, X, buf, k0, u_V, p_sup_abs, mech, dt, n):
 
 
 @njit(cache=True)
-def _log_so3(R):
-    c = min(1.0, max(-1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
-    th = math.acos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-9:
-        return 0.5 * v
-    return th / (2.0 * math.sin(th)) * v
-
-
-@njit(cache=True)
 def platform_rates(R, p_EE, v_c, om, a, b, h_EE, com_P):
     """Leg lengths, unit vectors, joint points and stroke rates of the platform state."""
     B, rho, uvec = _legs(R, p_EE, a, b, h_EE)
@@ -329,7 +319,7 @@ def advance_platform(P, X, buf, k0, u_V, p_sup_abs, st, geo, spec, dt, n):
                                     p_sup_abs, dt)
         r = p_EE - c
         x[:3] = p_EE - p_ref
-        x[3:] = _log_so3(R @ R_ref.T)
+        x[3:] = so3_log(R @ R_ref.T)
         tw[:3] = v_c + np.array([om[1] * r[2] - om[2] * r[1], om[2] * r[0] - om[0] * r[2],
                                  om[0] * r[1] - om[1] * r[0]])
         tw[3:] = om
@@ -337,7 +327,7 @@ def advance_platform(P, X, buf, k0, u_V, p_sup_abs, st, geo, spec, dt, n):
         acc, alpha = platform_wrench_accel(R, p_EE, v_c, om, Q, w_spec, a, b, h_EE, com_P, mass, I_P, g_z)
         v_c = v_c + dt * acc
         om = om + dt * alpha
-        Rn = _exp_so3(om * dt) @ R
+        Rn = so3_exp(om * dt) @ R
         c_new = c + dt * v_c
         p_new = c_new - Rn @ (com_P - np.array([0.0, 0.0, h_EE]))
         st[0:3] = p_new
@@ -537,11 +527,11 @@ class C5C6Specimen(LinearSpecimen):
         super().__init__(K, np.diag(D), "c5c6")
 
     def _w(self, x: np.ndarray) -> np.ndarray:
-        R = _exp_so3(np.ascontiguousarray(x[3:])) @ self.R56
+        R = so3_exp(np.ascontiguousarray(x[3:])) @ self.R56
         return self.seg.wrench(R, self.p56 + x[:3])
 
     def update(self, R, p, twist):
-        x = np.concatenate([p - self.p_ref, _log_so3(np.ascontiguousarray(R @ self.R_ref.T))])
+        x = np.concatenate([p - self.p_ref, so3_log(np.ascontiguousarray(R @ self.R_ref.T))])
         return self._w(x) + self.K @ x
 
 

@@ -34,7 +34,7 @@ from platform_ctrl import muscle as mu
 from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.control import Guard, ImprovedController, PlatformForceControl, ThesisController
 from platform_ctrl.plant import Effects, PlatformRig, TestBed
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
 
 LEAD_IN_S = 3.0          # settle on the first target before t = 0 (not scored)
 SAMPLE_S = 1e-3

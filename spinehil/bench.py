@@ -164,23 +164,17 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
     import sys
 
     from platform_ctrl.plant import LinearSpecimen
-    from spinehil import lockstep
-    from spinehil.nodes import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
-    from spinehil.protocol import PROTOCOL_DIR, load_protocol
+    from spinehil.hil import lockstep
+    from spinehil.hil.nodes import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
+    from spinehil.hil.protocol import available_protocols, load_protocol
 
-    from spinehil.errors import InputError
-    from spinehil.messages import MODES
+    from spinehil.core.errors import InputError
+    from spinehil.hil.messages import MODES
     bad = [m for m in modes if m not in MODES]
     if bad:
         raise InputError(f"bench stability: mode(s) {', '.join(map(repr, bad))}: expected {', '.join(MODES)}")
     if names is None:
-        names = []
-        for p in sorted(PROTOCOL_DIR.glob("*.toml")):
-            try:
-                if load_protocol(p.stem).mode in modes:
-                    names.append(p.stem)
-            except Exception:          # the static Moroney case file is not a HIL protocol
-                continue
+        names = [n for n in available_protocols() if load_protocol(n).mode in modes]
     out: dict[str, Any] = {"machine": machine(), "coupling_N_per_m_Nm_per_rad": COUPLING_STIFFNESS.tolist(),
                            "articulating_coupling_Nm_per_rad": ARTICULATING_COUPLING_NM_PER_RAD,
                            "protocols": {}}

@@ -1,6 +1,6 @@
 """The ``spinehil`` command line.
 
-Errors that name what is wrong (:class:`~spinehil.errors.SpinehilError`) are
+Errors that name what is wrong (:class:`~spinehil.core.errors.SpinehilError`) are
 printed as ``spinehil: error: ...`` with exit status 2; output files are
 written only once everything they hold has been computed (atomic rename), so a
 failed run leaves no partial file.
@@ -14,14 +14,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from spinehil.errors import InputError, SpinehilError
-from spinehil.files import write_atomic, write_json  # noqa: F401  (re-exported)
+from spinehil.core.errors import InputError, SpinehilError
+from spinehil.core.files import write_atomic, write_json  # noqa: F401  (re-exported)
 
 
 def parse_load_arg(text: str) -> tuple[list[float], list[float]]:
     """``"Fx=0,Fy=0,Fz=-49,Mx=0,My=1.8,Mz=0"`` (N, Nm) -> (force, moment); names bad fields."""
-    from spinehil.paramfile import suggest
-    from spinehil.units import parse_finite
+    from spinehil.core.paramfile import suggest
+    from spinehil.core.units import parse_finite
     from vertebra_model.validation import LOAD_KEYS
 
     F, M = [0.0] * 3, [0.0] * 3
@@ -191,19 +191,6 @@ def _bench_platform(args) -> int:
     return 0
 
 
-def load_models(folder: str | None) -> list:
-    """The six identified actuator models: DIR/actuator_{1..6}.toml (``spinehil identify``);
-    default the shipped set identified on the simulated rig."""
-    from platform_ctrl.actuator_model import ActuatorModel
-
-    base = Path(folder) if folder else Path(__file__).resolve().parent.parent / "platform_ctrl" / "params" / "identified"
-    missing = [i for i in range(1, 7) if not (base / f"actuator_{i}.toml").exists()]
-    if missing:
-        raise InputError(f"{base}: no identified model for actuator(s) {missing}; "
-                         f"run `spinehil identify --all --out {base}` first")
-    return [ActuatorModel.load(base / f"actuator_{i}.toml") for i in range(1, 7)]
-
-
 def _bench_loop(args) -> int:
     """60 s of the virtual-specimen loop at 1 kHz over Zenoh (rig, controller, model,
     supervisor, recorder as processes): latency, deadline misses, achieved rate."""
@@ -211,7 +198,7 @@ def _bench_loop(args) -> int:
     import tempfile
 
     from spinehil.bench import machine
-    from spinehil.hil import run_hil
+    from spinehil.hil.launcher import run_hil
 
     out = args.out or tempfile.mkdtemp(prefix="spinehil_bench_loop_")
     # beside the run, a bare 1 kHz sleep loop: the misses this machine causes by itself
@@ -255,6 +242,7 @@ def _bench_loop(args) -> int:
 
 
 def _bench_control(args) -> int:
+    from platform_ctrl.actuator_model import load_identified
     from platform_ctrl.scenarios import scenarios
     from spinehil.bench import bench_control
 
@@ -264,9 +252,9 @@ def _bench_control(args) -> int:
         names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
         for n in names:
             if n not in known:
-                from spinehil.paramfile import suggest
+                from spinehil.core.paramfile import suggest
                 raise InputError(f"scenario {n!r} unknown" + suggest(n, known))
-    models = load_models(args.models)
+    models = load_identified(args.models)
     res = bench_control(models, names, short=args.short, effects_spec=args.effects, seed=args.seed,
                         plot_dir=args.plot)
     print(f"machine: {res['machine']['processor']}, {res['machine']['cpus']} cpus; truth-plant effects: "
@@ -307,11 +295,11 @@ def format_control(res: dict) -> str:
 
 
 def cmd_implant_test(args) -> int:
-    from spinehil.implant_test import format_implant_test, implant_test
+    from spinehil.implant_run import format_implant_test, implant_test
     res = implant_test(args.protocol, args.implant, args.effects, progress=False)
     print(format_implant_test(res))
     if args.json:
-        from spinehil.files import write_json
+        from spinehil.core.files import write_json
         write_json(args.json, res)
         print(f"JSON: {args.json}")
     return 0
@@ -335,7 +323,7 @@ def cmd_residual(args) -> int:
         if rep.get(k):
             print(f"{k.replace('_', ' ')}: {', '.join(rep[k])}")
     if args.json:
-        from spinehil.files import write_json
+        from spinehil.core.files import write_json
         write_json(args.json, rep)
         print(f"JSON: {args.json}")
     return 0
@@ -355,8 +343,8 @@ def cmd_demo(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from spinehil.hil import run_hil
-    from spinehil.protocol import load_protocol
+    from spinehil.hil.launcher import run_hil
+    from spinehil.hil.protocol import load_protocol
 
     proto = load_protocol(args.protocol)            # a malformed protocol fails before anything starts
     out = args.out or f"runs/{proto.name}"
@@ -523,7 +511,7 @@ def _actuators_in(data) -> list[int]:
 
 def _identify_files(args) -> int:
     from platform_ctrl.identification import analyse_psf, analyse_steps, build_model
-    from spinehil.channels import read_csv
+    from spinehil.core.channels import read_csv
 
     psf_data = read_csv(args.data)
     steps_data = read_csv(args.steps_data) if args.steps_data else None

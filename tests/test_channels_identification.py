@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from platform_ctrl.identification import fit_force_polynomial, table_4_2
-from spinehil.channels import read_csv
-from spinehil.errors import InputError
+from spinehil.core.channels import read_csv
+from spinehil.core.errors import InputError
 
 
 def test_read_csv_converts_units(tmp_path):

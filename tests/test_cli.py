@@ -3,7 +3,7 @@ import json
 import pytest
 
 from spinehil.cli import main, parse_load_arg
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
 
 
 def test_solve_writes_pose_and_elements(tmp_path):
@@ -34,9 +34,9 @@ def test_error_exit_and_no_partial_file(tmp_path, capsys):
 
 
 def test_misspelled_parameter_file(tmp_path, capsys):
-    from vertebra_model.parameters import PARAMS_DIR
+    from vertebra_model import params_path
     bad = tmp_path / "bad.toml"
-    bad.write_text((PARAMS_DIR / "de_jager_1996.toml").read_text().replace('"b_f [Ns/m]"', '"bf [Ns/m]"'))
+    bad.write_text((params_path("de_jager_1996")).read_text().replace('"b_f [Ns/m]"', '"bf [Ns/m]"'))
     out = tmp_path / "s.json"
     assert main(["solve", "--load", "My=1", "--params", str(bad), "--json", str(out)]) == 2
     err = capsys.readouterr().err

@@ -6,12 +6,12 @@ import pytest
 from platform_ctrl.control import Guard, ImprovedController, ThesisController, envelope, table_4_4
 from platform_ctrl.plant import Effects, TestBed
 from platform_ctrl.scenarios import metrics, run_scenario, scenarios
-from spinehil.cli import load_models
+from platform_ctrl.actuator_model import load_identified
 
 
 @pytest.fixture(scope="module")
 def models():
-    return load_models(None)
+    return load_identified()
 
 
 def test_table_4_4_schedule():

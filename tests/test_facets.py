@@ -3,7 +3,8 @@ import pytest
 
 from vertebra_model.elements import edge_face_penetration
 from vertebra_model.facets import FacetPair
-from vertebra_model.parameters import FacetBody, rot_x
+from spinehil.core.spatial import rot_x
+from vertebra_model.parameters import FacetBody
 
 H = 1e-3  # half-height [m]
 

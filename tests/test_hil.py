@@ -8,15 +8,15 @@ import pytest
 from platform_ctrl import kinetostatics as ks
 from platform_ctrl.geometry import load_platform
 from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
-from spinehil.cli import load_models
-from spinehil.lockstep import Lockstep
-from spinehil.messages import FLAG_TAKEOVER, Codec
-from spinehil.nodes import ControllerNode, RigNode, SupervisorNode
-from spinehil.protocol import load_protocol
+from platform_ctrl.actuator_model import load_identified
+from spinehil.hil.lockstep import Lockstep
+from spinehil.hil.messages import FLAG_TAKEOVER, Codec
+from spinehil.hil.nodes import ControllerNode, RigNode, SupervisorNode
+from spinehil.hil.protocol import load_protocol
 
 KEY = b"test-run-key"
 G = load_platform()
-MODELS = load_models(None)
+MODELS = load_identified()
 
 
 class StubModel:
@@ -274,7 +274,7 @@ name = "hold"
 def test_virtual_specimen_reproduces_the_model_equilibrium(tmp_path):
     """Nothing in the slot, the model in the loop: the platform settles where C6 would
     sit under 49 N preload + 1.8 Nm flexion (the model's own statics)."""
-    from spinehil import lockstep
+    from spinehil.hil import lockstep
     from vertebra_model.model import Segment
     from vertebra_model.statics import solve_equilibrium
     f = tmp_path / "flx.toml"
@@ -298,7 +298,7 @@ def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
     """An elastomeric disc in the slot, the model renders the tissues without disc: under
     49 N + 1.8 Nm flexion C5 settles where the implanted segment's statics put it (the
     coupling must not carry the implant's share: it did, 3.7 deg against 2.3 deg)."""
-    from spinehil import lockstep
+    from spinehil.hil import lockstep
     from vertebra_model.implants import ElastomericDisc, implanted_equilibrium
     from vertebra_model.model import Segment
     from vertebra_model.statics import solve_equilibrium
@@ -324,7 +324,7 @@ def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
 def test_implant_specimen_keeps_the_implant_damping():
     """The simulated implant brings its own damping into the rig (without it the 600 N/mm
     disc rang at 66 Hz in the force loop), and at least 5 % of critical on every axis."""
-    from spinehil.lockstep import ImplantSpecimen, share_axes_of
+    from spinehil.hil.lockstep import ImplantSpecimen, share_axes_of
     from vertebra_model.implants import BallSocketImplant, ElastomericDisc
     s = ImplantSpecimen(ElastomericDisc(), G)
     assert np.diag(s.D)[:3] == pytest.approx([1000.0] * 3, rel=0.02)       # Ns/m, the disc's b
@@ -342,7 +342,7 @@ def test_virtual_specimen_is_stable_without_the_muscles_hysteresis(tmp_path):
     """With the plant's effects off nothing but the loop damps the virtual specimen: without
     the band-limited coupling damper a 1.9 Hz rocking grew (0.83 deg at 4.4 s, 7 deg at 10 s)."""
     from platform_ctrl.plant import Effects
-    from spinehil import lockstep
+    from spinehil.hil import lockstep
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
     ls = lockstep.build(load_protocol(str(f)), effects=Effects.none())
@@ -356,7 +356,7 @@ def test_virtual_specimen_is_stable_without_the_muscles_hysteresis(tmp_path):
 
 def test_replay_rig_feeds_recorded_samples(tmp_path):
     """--rig replay: a channel CSV (as the recorder exports) drives the controller."""
-    from spinehil.nodes import ReplayRigNode
+    from spinehil.hil.nodes import ReplayRigNode
     ls = _setup("wrench")
     rows = []
     for k in range(300):
@@ -401,7 +401,7 @@ name = "flexion 1.8 Nm"
 def test_implant_test_report_matches_the_implanted_statics(tmp_path):
     """spinehil implant-test at the end of a 1.8 Nm hold: C5's rotation from the rig's strokes
     and the implant's load from its load cells, beside the implanted and intact statics."""
-    from spinehil.implant_test import format_implant_test, implant_test
+    from spinehil.implant_run import format_implant_test, implant_test
     f = tmp_path / "hold.toml"
     f.write_text(RAMP_HOLD_IMPLANT)
     res = implant_test(str(f))
@@ -420,7 +420,7 @@ def test_implant_test_report_matches_the_implanted_statics(tmp_path):
 def test_ball_and_socket_implant_at_a_hold(tmp_path):
     """The articulating implant (the virtual C6 turns about the ball's centre, a rendered
     rotational damper): at the end of a 1.8 Nm hold within 0.2 deg of the implanted statics."""
-    from spinehil.implant_test import implant_test
+    from spinehil.implant_run import implant_test
     f = tmp_path / "hold_bs.toml"
     f.write_text(RAMP_HOLD_IMPLANT.replace('type = "elastomeric"', 'type = "ball_socket"'))
     res = implant_test(str(f))
@@ -445,7 +445,7 @@ def test_ball_and_socket_under_half_hertz_cycles(effects):
     deg with the plant's effects off and 6.5 deg with them on, against 2.48 deg; with a
     damper sized for the coupling alone lateral bending lagged the load by 60 deg and
     read 0.1-2 deg at the extremes against 7.4 deg."""
-    from spinehil.implant_test import implant_test
+    from spinehil.implant_run import implant_test
     res = implant_test("implant_ball_socket", effects=effects)
     assert res["implant"] == "ball_socket"
     assert sorted({r["axis"] for r in res["instants"]}) == ["Mx", "My"]
@@ -458,14 +458,14 @@ def test_ball_and_socket_under_half_hertz_cycles(effects):
 def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):
     """The CLI wiring of `spinehil demo` and `spinehil run` (the processes themselves are
     tested in test_hil_processes): every option reaches run_hil."""
-    import spinehil.hil
+    import spinehil.hil.launcher
     from spinehil import cli
     calls = []
 
     def fake(protocol, out, **kw):
         calls.append((protocol, out, kw))
         return {"wall_s": 0.0, "processes": {}}
-    monkeypatch.setattr(spinehil.hil, "run_hil", fake)
+    monkeypatch.setattr(spinehil.hil.launcher, "run_hil", fake)
     assert cli.main(["demo", "--out", str(tmp_path / "d")]) == 0
     assert calls[-1][0] == "demo_wrench" and calls[-1][2]["implant"] is None
     assert cli.main(["run", "implant_siskey", "--implant", "ball_socket", "--out", str(tmp_path / "r")]) == 0
@@ -488,8 +488,8 @@ def _target_steps(ls, n):
 
 def test_swapping_the_cylinder_model_for_the_hyperellipsoid_one_is_bumpless(tmp_path):
     """A second model process (the other facet model) takes over the wrench stream mid-run."""
-    from spinehil import lockstep
-    from spinehil.nodes import ModelNode
+    from spinehil.hil import lockstep
+    from spinehil.hil.nodes import ModelNode
     from vertebra_model.model import Segment
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
@@ -517,8 +517,8 @@ def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     sensor stream (takeover flag, its sample clock and sequence going on). The recording
     is of another run of the same protocol (another seed of the plant's spread and noise),
     so the replayed pose does not continue the live one exactly."""
-    from spinehil import lockstep
-    from spinehil.nodes import ReplayRigNode
+    from spinehil.hil import lockstep
+    from spinehil.hil.nodes import ReplayRigNode
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
     proto = load_protocol(str(f))
@@ -603,7 +603,7 @@ def test_coupling_damper_damps_each_mode_at_its_own_stiffness():
     """nodes.coupling_damper: 0.3 of critical for the tissues' tangent in series with the
     coupling, a full matrix: a stiff specimen gets the coupling's damper, a free direction
     (a joint's neutral zone, here an oblique one) none, and every mode its damping ratio."""
-    from spinehil.nodes import coupling_damper
+    from spinehil.hil.nodes import coupling_damper
     K_c, m = np.array([60.0, 60.0, 60.0]), np.array([0.03] * 3)
     D = coupling_damper(np.eye(3) * 1e6, K_c, m, 0.3)
     assert np.allclose(D, np.diag(2 * 0.3 * np.sqrt(K_c * m)), rtol=1e-4)

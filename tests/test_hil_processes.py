@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from spinehil.hil import free_port
-from spinehil.recorder import read_recording
+from spinehil.hil.launcher import free_port
+from spinehil.hil.recorder import read_recording
 
 
 def _spawn(args, log):
@@ -24,14 +24,14 @@ def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--key-file", str(key), "--connect", ep]
-    sup = _spawn(["-m", "spinehil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
                   "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
                  tmp_path / "supervisor.log")
     time.sleep(0.3)
-    rig = _spawn(["-m", "spinehil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
-    ctrl = _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
+    rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
+    ctrl = _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                   tmp_path / "controller.log")
-    rec = _spawn(["-m", "spinehil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
+    rec = _spawn(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
     procs = [sup, rig, ctrl, rec]
     try:
         _wait_until_running(tmp_path, sup)
@@ -84,17 +84,17 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     key.write_bytes(b"0123456789abcdef")
     ep = f"tcp/127.0.0.1:{free_port()}"
     common = ["--key-file", str(key), "--connect", ep]
-    sup = _spawn(["-m", "spinehil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
                   "--protocol", "pure_moment_flexext", "--expect", "rig,controller,model-cylinder",
                   "--deadline-ms", "100"], tmp_path / "supervisor.log")
     time.sleep(0.3)
     procs = {"supervisor": sup,
-             "rig": _spawn(["-m", "spinehil.realtime", "rig", *common, "--mode", "virtual"], tmp_path / "rig.log"),
-             "controller": _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
+             "rig": _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "virtual"], tmp_path / "rig.log"),
+             "controller": _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                                   tmp_path / "controller.log"),
-             "model": _spawn(["-m", "spinehil.realtime", "model", *common, "--mode", "virtual"],
+             "model": _spawn(["-m", "spinehil.hil.realtime", "model", *common, "--mode", "virtual"],
                              tmp_path / "model.log"),
-             "recorder": _spawn(["-m", "spinehil.recorder", *common, "--out", str(tmp_path / "rec.mcap")],
+             "recorder": _spawn(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")],
                                 tmp_path / "recorder.log")}
     try:
         _wait_until_running(tmp_path, sup)
@@ -123,8 +123,8 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
 def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     """The rig process is replaced during a run: a replay process takes over the sensor
     stream (--replay --takeover), then the simulator is killed; the run goes on."""
-    from spinehil import lockstep
-    from spinehil.protocol import load_protocol
+    from spinehil.hil import lockstep
+    from spinehil.hil.protocol import load_protocol
     rec = lockstep.build(load_protocol("demo_wrench"), seed=1)      # a recording to replay
     rec.sup.arm()
     rec.sup.start(0.0)
@@ -133,17 +133,17 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     key.write_bytes(b"0123456789abcdef")
     ep = f"tcp/127.0.0.1:{free_port()}"
     common = ["--key-file", str(key), "--connect", ep]
-    sup = _spawn(["-m", "spinehil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
                   "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
                  tmp_path / "supervisor.log")
     time.sleep(0.3)
     procs = {"supervisor": sup,
-             "rig": _spawn(["-m", "spinehil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log"),
-             "controller": _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
+             "rig": _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log"),
+             "controller": _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                                   tmp_path / "controller.log")}
     try:
         _wait_until_running(tmp_path, sup)
-        procs["replay"] = _spawn(["-m", "spinehil.realtime", "rig", *common, "--replay",
+        procs["replay"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--replay",
                                   str(tmp_path / "replay.csv"), "--takeover"], tmp_path / "replay.log")
         t0 = time.time()
         while "took over" not in (tmp_path / "replay.log").read_text() and time.time() - t0 < 60:
@@ -164,21 +164,21 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
 
 def test_processes_in_client_mode_run_through_a_router(tmp_path):
     """The several-hosts configuration of docs/interfaces.md on loopback: a zenoh router
-    (`python -m spinehil.realtime router`) and every process in client mode connected
+    (`python -m spinehil.hil.realtime router`) and every process in client mode connected
     to it, none listening; the run starts, the recorder records it, and a kill of the
     rig ends it in the safe state as in peer mode."""
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = _spawn(["-m", "spinehil.realtime", "router", "--listen", ep], tmp_path / "router.log")
+    router = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep], tmp_path / "router.log")
     common = ["--key-file", str(key), "--zenoh-mode", "client", "--connect", ep]
     time.sleep(0.5)
-    sup = _spawn(["-m", "spinehil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
+    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
                   "--expect", "rig,controller", "--deadline-ms", "100"], tmp_path / "supervisor.log")
-    rig = _spawn(["-m", "spinehil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
-    ctrl = _spawn(["-m", "spinehil.realtime", "controller", *common, "--deadline-ms", "100"],
+    rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
+    ctrl = _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                   tmp_path / "controller.log")
-    rec = _spawn(["-m", "spinehil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
+    rec = _spawn(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
     procs = [sup, rig, ctrl, rec, router]
     try:
         _wait_until_running(tmp_path, sup)
@@ -202,7 +202,7 @@ def test_the_ball_and_socket_implant_test_runs_over_zenoh(tmp_path):
     rotational coupling at 90 Nm/rad passed lockstep but tripped over Zenoh, where the
     target is 2-5 ms old and some poses go unanswered; the model compiling at its first
     pose (5.8 s) tripped the wrench deadline before the warm-up."""
-    from spinehil.hil import run_hil
+    from spinehil.hil.launcher import run_hil
     res = run_hil("implant_ball_socket", tmp_path / "run", progress=False, deadline_ms=100.0)
     assert res["safe_state"] is False, res["processes"]
     assert res["force_rms_error_N"] < 10.0

@@ -11,7 +11,7 @@ from platform_ctrl import muscle as mu
 from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.plant import Effects, TestBed
 from spinehil.cli import main
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
 
 STROKES = idn.stroke_grid(5)          # +20, +10, 0, -10, -20 mm
 STEP_STROKES = idn.stroke_grid(3)
@@ -165,7 +165,7 @@ def test_bad_records_are_named(tmp_path, ideal):
     psf = ideal[2]
     f = tmp_path / "noQ.csv"
     f.write_text("t [s],u1 [V],p1 [bar],s1 [mm]\n" + "".join(f"{k * 1e-3},5,1,0\n" for k in range(1, 80)))
-    from spinehil.channels import read_csv
+    from spinehil.core.channels import read_csv
     with pytest.raises(InputError, match="'Q1' missing"):
         idn.analyse_psf(read_csv(f), 1)
     short = {k: v[:10] for k, v in psf.items()}

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
+from spinehil.core.spatial import so3_exp, transport
 from tests.conftest import fd_stiffness
 from vertebra_model.implants import (BALL_FRICTION_COEFFICIENT, BallSocketImplant, ElastomericDisc,
                                      _kinematics, cup_contact_tensor, implanted_equilibrium,
-                                     intact_equilibrium, intact_reference_pose, load_sharing_report,
-                                     so3_exp, so3_log, transport)
+                                     intact_equilibrium, intact_reference_pose, load_sharing_report)
 from vertebra_model.model import Segment
 
 RNG = np.random.default_rng(7)
@@ -77,23 +77,6 @@ def test_disc_keyword_is_checked(params):
 
 
 # ------------------------------------------------------------------ conventions
-
-def test_so3_log_exp_round_trip():
-    for _ in range(5):
-        th = RNG.normal(0, 0.5, 3)
-        assert so3_log(so3_exp(th)) == pytest.approx(th, rel=1e-10, abs=1e-12)
-
-
-def test_transport_keeps_the_power_of_a_rigid_motion():
-    w = RNG.normal(size=6)
-    A, B = RNG.normal(size=3) * 0.01, RNG.normal(size=3) * 0.01
-    v_A, om = RNG.normal(size=3), RNG.normal(size=3)
-    v_B = v_A + np.cross(om, B - A)
-    wB = transport(w, A, B)
-    assert wB[:3] == pytest.approx(w[:3])
-    assert wB[3:] - w[3:] == pytest.approx(np.cross(A - B, w[:3]))     # changes as r x F
-    assert w[:3] @ v_A + w[3:] @ om == pytest.approx(wB[:3] @ v_B + wB[3:] @ om)
-
 
 @pytest.mark.parametrize("make", [ElastomericDisc, BallSocketImplant])
 def test_wrench_about_K5_does_the_virtual_work_of_the_generalized_force(no_disc, make):

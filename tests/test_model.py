@@ -92,7 +92,7 @@ def test_elements_switch_removes_disc(params):
 
 
 def test_wrench_rejects_non_finite_input(segment):
-    from spinehil.errors import InputError
+    from spinehil.core.errors import InputError
     R, p = segment.pose_from_q(np.zeros(6))
     with pytest.raises(InputError, match="non-finite"):
         segment.wrench(R, p + np.array([np.nan, 0, 0]))

@@ -3,8 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from spinehil.errors import ParameterError
-from vertebra_model.parameters import PARAMS_DIR, bryant_angles, bryant_matrix, load_params
+from spinehil.core.errors import ParameterError
+from vertebra_model import params_path
+from vertebra_model.parameters import load_params
 
 
 def test_default_set_is_si(params):
@@ -18,7 +19,7 @@ def test_default_set_is_si(params):
 
 
 def _write(tmp_path, old, new):
-    text = (PARAMS_DIR / "de_jager_1996.toml").read_text()
+    text = (params_path("de_jager_1996")).read_text()
     assert old in text
     path = tmp_path / "bad.toml"
     path.write_text(text.replace(old, new, 1))
@@ -58,8 +59,3 @@ def test_unknown_override():
 def test_override_converts_units():
     p = load_params(overrides={"disc_centre.o_K5_z [m]": -0.007})
     assert p.o_K5[2] == pytest.approx(-0.007)
-
-
-def test_bryant_round_trip():
-    phi = np.array([0.1, -0.3, 0.25])
-    assert bryant_angles(bryant_matrix(phi)) == pytest.approx(phi)

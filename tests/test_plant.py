@@ -151,12 +151,12 @@ def test_nan_valve_command_goes_to_the_valve_centre():
 
 def test_platform_newton_euler_matches_pinocchio_aba():
     from platform_ctrl.dynamics import PlatformDynamics
-    from platform_ctrl.kinetostatics import _exp_so3
+    from spinehil.core.spatial import so3_exp
     rig = PlatformRig(effects=Effects.none())
     g = rig.g
     dyn = PlatformDynamics(g)
     rng = np.random.default_rng(1)
-    R = _exp_so3(rng.normal(0, 0.05, 3)) @ np.eye(3)
+    R = so3_exp(rng.normal(0, 0.05, 3)) @ np.eye(3)
     p = g.p_EE0 + rng.normal(0, 0.002, 3)
     om = rng.normal(0, 0.5, 3)
     v_c = rng.normal(0, 0.05, 3)

@@ -9,7 +9,8 @@ from platform_ctrl import analysis as an
 from platform_ctrl import kinetostatics as ks
 from platform_ctrl.dynamics import PlatformDynamics
 from platform_ctrl.geometry import load_platform
-from spinehil.errors import InputError, SolverError
+from spinehil.core.errors import InputError, SolverError
+from spinehil.core.spatial import so3_exp
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +70,8 @@ def test_inverse_jacobian_against_finite_differences(g):
         for j in range(6):
             t = np.zeros(6)
             t[j] = h
-            rp = ks.inverse_kinematics(g, ks._exp_so3(t[3:]) @ R, p + t[:3])
-            rm = ks.inverse_kinematics(g, ks._exp_so3(-t[3:]) @ R, p - t[:3])
+            rp = ks.inverse_kinematics(g, so3_exp(t[3:]) @ R, p + t[:3])
+            rm = ks.inverse_kinematics(g, so3_exp(-t[3:]) @ R, p - t[:3])
             fd[:, j] = (rp - rm) / (2 * h)
         assert np.abs(Jinv - fd).max() < 1e-7
 

@@ -1,12 +1,13 @@
-"""Load protocols (spinehil.protocol): shipped files, target histories, validation errors."""
+"""Load protocols (spinehil.hil.protocol): shipped files, target histories, validation errors."""
 
 import math
 
 import numpy as np
 import pytest
 
-from spinehil.errors import InputError, ParameterError
-from spinehil.protocol import (AXES, PROTOCOL_DIR, available_protocols, load_protocol, parse_protocol,
+import protocols as shipped
+from spinehil.core.errors import InputError, ParameterError
+from spinehil.hil.protocol import (AXES, available_protocols, load_protocol, parse_protocol,
                                platform_capability)
 
 SHIPPED = {"demo", "moroney_hil", "platform_fig5_6", "platform_fig5_8", "pure_moment_flexext",
@@ -51,13 +52,14 @@ def test_every_shipped_file_loads(protocols):
         if p.mode == "virtual":
             assert p.frame == "segment"
     # by path as well as by name
-    q = load_protocol(PROTOCOL_DIR / "demo.toml")
+    q = load_protocol(shipped.path("demo"))
     assert q.duration == protocols["demo"].duration
 
 
 def test_static_moroney_file_is_not_a_hil_protocol():
+    from vertebra_model.validation import LOAD_CASES_FILE
     with pytest.raises(ParameterError, match="static load-case file"):
-        load_protocol("moroney_1988")
+        load_protocol(LOAD_CASES_FILE)
 
 
 def test_unknown_name_suggests():
@@ -121,7 +123,7 @@ def test_demo_reaches_its_values(protocols):
 
 
 def test_moroney_hil_holds_the_moroney_cases(protocols):
-    from vertebra_model.validation import load_protocol as load_cases
+    from vertebra_model.validation import load_cases
     cases = load_cases()
     p = protocols["moroney_hil"]
     assert np.allclose(p.preload[:3], cases.preload_force)

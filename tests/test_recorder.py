@@ -1,4 +1,4 @@
-"""Run recordings (spinehil.recorder): MCAP round trip, metadata, crash safety under
+"""Run recordings (spinehil.hil.recorder): MCAP round trip, metadata, crash safety under
 SIGKILL, tolerant reading of cut-off files, CSV export, the Zenoh recorder process."""
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spinehil.channels import read_csv
-from spinehil.errors import InputError
-from spinehil.messages import Codec, keys
-from spinehil.recorder import (ENCODING, SCHEMA_ENCODING, Recorder, RecorderSink, export_csv, export_foxglove,
+from spinehil.core.channels import read_csv
+from spinehil.core.errors import InputError
+from spinehil.hil.messages import Codec, keys
+from spinehil.hil.recorder import (ENCODING, SCHEMA_ENCODING, Recorder, RecorderSink, export_csv, export_foxglove,
                                layout_schema, read_recording)
 
 KEY = b"run-key-of-the-test"
@@ -79,8 +79,8 @@ def test_round_trip_metadata_and_schemas(tmp_path):
     assert float(run["loop_dt [s]"]) == 1e-3
     assert run["start_time"] and int(run["start_time_ns"]) > 0 and run["authenticated"] == "true"
     assert KEY.decode() not in json.dumps(r.metadata)            # a fingerprint, never the key
-    assert r.metadata["spinehil.units"]["sensors.p"] == "Pa"
-    assert r.metadata["spinehil.units"]["status.loop_dt"] == "s"
+    assert r.metadata["spinehil.core.units"]["sensors.p"] == "Pa"
+    assert r.metadata["spinehil.core.units"]["status.loop_dt"] == "s"
     end = r.metadata["spinehil.end"]
     assert end["closed"] == "clean" and int(end["messages"]) == len(msgs)
     assert float(end["max_flush_delay [s]"]) >= 0
@@ -213,8 +213,8 @@ def test_corrupt_chunk_stops_reading_there(tmp_path):
 CHILD = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from spinehil.messages import Codec, keys
-    from spinehil.recorder import Recorder
+    from spinehil.hil.messages import Codec, keys
+    from spinehil.hil.recorder import Recorder
     c = Codec(b"k")
     rec = Recorder(sys.argv[1], {"rig": "sim", "protocol": "kill test"}, key=b"k", flush_interval=0.05)
     print("start", flush=True)
@@ -285,7 +285,7 @@ def test_csv_export_round_trip(tmp_path):
     assert np.allclose(d["t"], ch["t"]) and np.allclose(d["Mz"], 5 + i) and np.allclose(d["Q3"], 100.0 + i)
     assert out["loop_dt [s]"]["max"] == pytest.approx(1e-3)
     # the replay rig reads the export
-    from spinehil.nodes import ReplayRigNode
+    from spinehil.hil.nodes import ReplayRigNode
     rig = ReplayRigNode(tmp_path / "run.csv", Codec())
     assert rig.Q.shape == (n - 1, 6)
 
@@ -327,7 +327,7 @@ def test_recorder_process_over_zenoh(tmp_path, how):
     port = _free_port()
     out = tmp_path / "rec.mcap"
     (tmp_path / "key").write_bytes(KEY)
-    proc = subprocess.Popen([sys.executable, "-m", "spinehil.recorder", "--rig", "zt", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "spinehil.hil.recorder", "--rig", "zt", "--out", str(out),
                              "--key-file", str(tmp_path / "key"), "--connect", "--listen",
                              f"tcp/127.0.0.1:{port}", "--meta", "protocol=zenoh test"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
@@ -381,7 +381,7 @@ def test_repair_makes_a_killed_recording_complete_for_standard_readers(tmp_path)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:size + 20])        # killed in the middle of a chunk
     from mcap.reader import make_reader
-    from spinehil.recorder import main
+    from spinehil.hil.recorder import main
     assert main(["repair", str(cut), str(tmp_path / "fixed.mcap")]) == 0
     with open(tmp_path / "fixed.mcap", "rb") as f:
         reader = make_reader(f)

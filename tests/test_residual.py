@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from spinehil.channels import write_csv
-from spinehil.errors import InputError
+from spinehil.core.channels import write_csv
+from spinehil.core.errors import InputError
 from spinehil.residual import synth
 from spinehil.residual.report import run
 
@@ -131,8 +131,8 @@ def test_recording_and_mat_inputs(tmp_path):
     """An MCAP recording of this project and a MATLAB file give the same answer as the CSV."""
     from scipy.io import savemat
 
-    from spinehil.messages import Codec, keys
-    from spinehil.recorder import Recorder
+    from spinehil.hil.messages import Codec, keys
+    from spinehil.hil.recorder import Recorder
     ch, _ = synth.actuator_data(effects=["drift"], seed=7, n_actuators=1)
     n = len(ch["t"])
     k = keys("sim")

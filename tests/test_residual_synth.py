@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from spinehil.channels import channel_dimension, read_csv
-from spinehil.errors import InputError
+from spinehil.core.channels import channel_dimension, read_csv
+from spinehil.core.errors import InputError
 from spinehil.residual import synth
-from spinehil.channels import write_csv
+from spinehil.core.channels import write_csv
 from spinehil.residual.synth import VERTEBRA_NOISE, actuator_data, pose_from_displacement, vertebra_data
 from vertebra_model.model import Segment
 

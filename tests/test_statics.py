@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from spinehil.errors import InputError, SolverError
+from spinehil.core.errors import InputError, SolverError
 from vertebra_model.dynamics import relax
 from vertebra_model.statics import load_curve, solve_equilibrium
 

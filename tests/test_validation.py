@@ -9,9 +9,9 @@ two facet variants within 25 % of each other in every moment case.
 
 import pytest
 
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
 from vertebra_model.model import Segment
-from vertebra_model.validation import load_protocol, validate
+from vertebra_model.validation import load_cases, validate
 
 
 @pytest.fixture(scope="module")
@@ -64,10 +64,10 @@ def test_malformed_protocol_names_field(tmp_path):
     p = tmp_path / "p.toml"
     p.write_text('name = "x"\n[[cases]]\nname = "FLX"\n"My [Nmm]" = 1.8\nmain = "phiy"\n')
     with pytest.raises(InputError, match=r"FLX.*Nmm"):
-        load_protocol(p)
+        load_cases(p)
     p.write_text('name = "x"\n[[cases]]\nname = "FLX"\n"Mq [Nm]" = 1.8\nmain = "phiy"\n')
     with pytest.raises(InputError, match="Mq"):
-        load_protocol(p)
+        load_cases(p)
     p.write_text('name = "x"\nstepz = 3\n')
     with pytest.raises(InputError, match="stepz"):
-        load_protocol(p)
+        load_cases(p)

@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from vertebra_model.model import Segment
-from vertebra_model.parameters import PARAMS_DIR, SIDES, load_params
-from vertebra_model.validation import load_protocol, load_reference, validate
+from vertebra_model import params_path
+from vertebra_model.parameters import SIDES, load_params
+from vertebra_model.validation import load_cases, load_reference, validate
 
-CALIBRATION_FILE = PARAMS_DIR / "calibration_moroney_forces.toml"
+CALIBRATION_FILE = params_path("calibration_moroney_forces")
 TUNED_ON = ("AS", "PS", "LS", "TNS", "CMP")
 JUDGED_ON = ("LB", "FLX", "EXT", "AR")
 
@@ -70,7 +71,7 @@ def calibrated_params(path: Path = CALIBRATION_FILE):
 
 
 def _force_case_errors(values: dict[str, float]) -> np.ndarray:
-    protocol = load_protocol()
+    protocol = load_cases()
     protocol.cases = [c for c in protocol.cases if c.name in TUNED_ON]
     res = validate(Segment(load_params(overrides=overrides_from(values))), protocol)
     return np.array([math.log(c["model"] / c["ref_mean"]) for c in res["cases"]])
@@ -141,7 +142,7 @@ def sensitivity(facets: str = "cylinder") -> dict[str, Any]:
             for u, label, ov in sensitivity_variations()]
     return {"facets": facets, "baseline": base, "rows": rows,
             "units": {c.name: ("mm" if c.main in ("x", "y", "z") else "deg")
-                      for c in load_protocol().cases},
+                      for c in load_cases().cases},
             "reference": {k: v.get("mean") for k, v in load_reference().items()}}
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from spinehil.errors import SolverError
+from spinehil.core.errors import SolverError
 from vertebra_model.model import ExternalLoad, Segment
 from vertebra_model.statics import relative_residual
 

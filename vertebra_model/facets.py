@@ -25,7 +25,7 @@ import numpy as np
 
 from vertebra_model import kernels
 from vertebra_model.parameters import FacetBody
-from vertebra_model.kernels import cross, skew
+from spinehil.core.spatial import cross, skew
 
 FACET_MODELS = ("cylinder", "hyperellipsoid")
 # coal's GJK/EPA tolerances [m]: the facet law is 1.2e6 N/m stiff, so the

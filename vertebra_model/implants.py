@@ -37,8 +37,8 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from spinehil.errors import InputError, SolverError
-from vertebra_model.kernels import cross, skew
+from spinehil.core.errors import InputError, SolverError
+from spinehil.core.spatial import cross, so3_exp, so3_left_jacobian_inv, so3_log, transport
 from vertebra_model.model import L_CHAR, ExternalLoad, Segment
 from vertebra_model.statics import MAX_ROTATION_RAD, MAX_TRANSLATION_M, load_curve, solve_equilibrium
 
@@ -68,53 +68,6 @@ NEWTON_TOL = 1e-10
 
 
 # ----------------------------------------------------------------- small helpers
-
-@njit(cache=True)
-def so3_log(Q):
-    """Rotation vector theta [rad] of a rotation matrix, Q = exp([theta]x); NaN within 1e-6 rad of pi."""
-    c = min(1.0, max(-1.0, 0.5 * (Q[0, 0] + Q[1, 1] + Q[2, 2] - 1.0)))
-    v = np.empty(3)
-    v[0] = 0.5 * (Q[2, 1] - Q[1, 2])
-    v[1] = 0.5 * (Q[0, 2] - Q[2, 0])
-    v[2] = 0.5 * (Q[1, 0] - Q[0, 1])
-    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if s < 1e-12 and c > 0.0:
-        return v
-    a = math.atan2(s, c)
-    if math.pi - a < 1e-6:
-        return np.full(3, np.nan)
-    return v * (a / s)
-
-
-@njit(cache=True)
-def so3_exp(theta):
-    """Rodrigues: the rotation matrix of a rotation vector [rad]."""
-    a = math.sqrt(theta[0] * theta[0] + theta[1] * theta[1] + theta[2] * theta[2])
-    S = skew(theta)
-    if a < 1e-8:
-        return np.eye(3) + S + 0.5 * (S @ S)
-    return np.eye(3) + (math.sin(a) / a) * S + ((1.0 - math.cos(a)) / (a * a)) * (S @ S)
-
-
-@njit(cache=True)
-def so3_left_jacobian_inv(theta):
-    """J_l^-1(theta): log(exp(dphi) exp(theta)) = theta + J_l^-1 dphi + O(dphi^2) (spatial dphi, K6 axes)."""
-    a = math.sqrt(theta[0] * theta[0] + theta[1] * theta[1] + theta[2] * theta[2])
-    S = skew(theta)
-    if a < 1e-4:
-        coef = 1.0 / 12.0 + a * a / 720.0
-    else:
-        coef = 1.0 / (a * a) - (1.0 + math.cos(a)) / (2.0 * a * math.sin(a))
-    return np.eye(3) - 0.5 * S + coef * (S @ S)
-
-
-def transport(wrench: np.ndarray, from_point: np.ndarray, to_point: np.ndarray) -> np.ndarray:
-    """The same wrench [N, Nm] with its moment taken about ``to_point`` instead of ``from_point`` [m].
-
-    M_to = M_from + (from - to) x F (rigid-body statics).
-    """
-    F = wrench[:3]
-    return np.concatenate([F, wrench[3:] + np.cross(from_point - to_point, F)])
 
 
 @njit(cache=True)
@@ -929,7 +882,7 @@ def load_sharing_report(cases: Sequence[tuple[str, Sequence[float], Sequence[flo
 
     ``cases``: (name, F [N], M [Nm]) in K6 axes at K5, each on top of the
     preload (default: the moment cases LB, FLX, EXT, AR of
-    protocols/moroney_1988.toml, 1.8 Nm, and its 49 N preload and 12
+    vertebra_model/reference/moroney_1988_load_cases.toml, 1.8 Nm, and its 49 N preload and 12
     continuation steps). ``implants``: name -> implant (default: a
     :class:`BallSocketImplant` and an :class:`ElastomericDisc` with default
     parameters). Each configuration goes unloaded -> preload -> preload + case
@@ -940,8 +893,8 @@ def load_sharing_report(cases: Sequence[tuple[str, Sequence[float], Sequence[flo
     moment about the K5 origin and its own moment about its centre, the facet
     force [N] and every ligament's force. Returns a JSON-shaped dict.
     """
-    from vertebra_model.validation import load_protocol
-    proto = load_protocol()
+    from vertebra_model.validation import load_cases
+    proto = load_cases()
     if cases is None:
         cases = [(c.name, c.force, c.moment) for c in proto.cases if c.name in MOMENT_CASES]
     pF = np.asarray(proto.preload_force if preload_force is None else preload_force, dtype=float)

@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from spinehil.core.spatial import bryant_angles, cross, skew
+
 # Layout of a row of the per-facet geometry array (constant per segment).
 G_RJ5, G_PJ5, G_R6, G_P6 = 0, 9, 12, 21          # R_J_C5 (9), p_J_C5 (3), R_K6_C6 (9), p_K6_C6 (3)
 G_S5, G_S6, G_H5, G_H6, G_R5, G_RR6 = 24, 25, 26, 27, 28, 29
@@ -31,23 +33,6 @@ FACET_OUT_WIDTH = 8
 
 
 # ----------------------------------------------------------------- small helpers
-
-@njit(cache=True)
-def skew(p):
-    S = np.zeros((3, 3))
-    S[0, 1], S[0, 2] = -p[2], p[1]
-    S[1, 0], S[1, 2] = p[2], -p[0]
-    S[2, 0], S[2, 1] = -p[1], p[0]
-    return S
-
-
-@njit(cache=True)
-def cross(a, b):
-    out = np.empty(3)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
 
 
 @njit(cache=True)
@@ -366,13 +351,6 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
     if tangent:
         K += -(J.T @ (D @ J)) - jacobian_derivative_term(J, w)
     return tau, K, w, scale
-
-
-@njit(cache=True)
-def bryant_angles(Rm):
-    """Bryant x-y-z angles of R = Rx Ry Rz (|phi_y| < 90 deg)."""
-    s = min(1.0, max(-1.0, Rm[0, 2]))
-    return np.array([math.atan2(-Rm[1, 2], Rm[2, 2]), math.asin(s), math.atan2(-Rm[0, 1], Rm[0, 0])])
 
 
 @njit(cache=True)

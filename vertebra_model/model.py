@@ -23,11 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
 from vertebra_model import elements as el
 from vertebra_model import kernels
 from vertebra_model.facets import FACET_MODELS, ContactGeometry, FacetPair
-from vertebra_model.parameters import SegmentParams, bryant_angles, load_params
+from spinehil.core.spatial import bryant_angles
+from vertebra_model.parameters import SegmentParams, load_params
 
 ELEMENTS = ("disc", "ligaments", "facets")
 JOINT_NAMES = ("disc_dx", "disc_dy", "disc_dz", "disc_phix", "disc_phiy", "disc_phiz")

@@ -3,27 +3,27 @@
 A parameter set is data (``vertebra_model/params/<name>.toml``); every number
 there cites its thesis table. Loading validates against a schema: an unknown or
 misspelled key, a missing or wrong unit, a non-finite number raise
-:class:`~spinehil.errors.ParameterError` naming the key and the file.
+:class:`~spinehil.core.errors.ParameterError` naming the key and the file.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from spinehil.errors import ParameterError
-from spinehil.paramfile import read_tables
+from spinehil.core.errors import ParameterError
+from spinehil.core.spatial import rot_x, rot_y
+from vertebra_model import params_path
+from spinehil.core.paramfile import read_tables
 
-PARAMS_DIR = Path(__file__).parent / "params"
 DEFAULT_SET = "de_jager_1996"
 LIGAMENT_NAMES = ("ALL", "PLL", "FL", "ISL", "CL_left", "CL_right")
 SIDES = ("left", "right")
 
-# Schema (spinehil.paramfile): section -> key -> dimension. None: dimensionless
+# Schema (spinehil.core.paramfile): section -> key -> dimension. None: dimensionless
 # number (no unit allowed); ("vec", dim): 3-vector; tuple of str: one of these
 # strings; str: any string.
 _LIGAMENT = {
@@ -150,40 +150,6 @@ class SegmentParams:
         return rot_y(self.phi_y_K6_K5)
 
 
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def bryant_matrix(phi: np.ndarray) -> np.ndarray:
-    """R = Rx(phi_x) Ry(phi_y) Rz(phi_z), Bryant angles x-y-z [rad] (thesis 5.1), in closed
-    form (the HIL loops call it every sample; the product of the three is 4x slower)."""
-    cx, sx = math.cos(phi[0]), math.sin(phi[0])
-    cy, sy = math.cos(phi[1]), math.sin(phi[1])
-    cz, sz = math.cos(phi[2]), math.sin(phi[2])
-    return np.array([[cy * cz, -cy * sz, sy],
-                     [cx * sz + sx * sy * cz, cx * cz - sx * sy * sz, -sx * cy],
-                     [sx * sz - cx * sy * cz, sx * cz + cx * sy * sz, cx * cy]])
-
-
-def bryant_angles(R: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`bryant_matrix` for |phi_y| < 90 deg [rad]."""
-    phi_y = math.asin(max(-1.0, min(1.0, R[0, 2])))
-    phi_x = math.atan2(-R[1, 2], R[2, 2])
-    phi_z = math.atan2(-R[0, 1], R[0, 0])
-    return np.array([phi_x, phi_y, phi_z])
-
-
 # ---------------------------------------------------------------- loading
 
 def load_params(name_or_path: str | Path = DEFAULT_SET,
@@ -195,7 +161,7 @@ def load_params(name_or_path: str | Path = DEFAULT_SET,
     """
     path = Path(name_or_path)
     if not path.suffix:
-        path = PARAMS_DIR / f"{name_or_path}.toml"
+        path = params_path(str(name_or_path))
     where = str(path)
     vals = read_tables(path, _SCHEMA, overrides)
 

@@ -16,7 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
-from spinehil.errors import SolverError
+from spinehil.core.errors import SolverError
 from vertebra_model.model import L_CHAR, Evaluation, ExternalLoad, Segment
 
 # The model's range of validity: beyond these deflections of the disc joint the

@@ -1,6 +1,6 @@
 """Validation of the C5-C6 model against Moroney et al. 1988 (thesis 2.3.3, Figure 2.17).
 
-Runs the load cases of ``protocols/moroney_1988.toml`` (Table 2.1 directions,
+Runs the load cases of ``vertebra_model/reference/moroney_1988_load_cases.toml`` (Table 2.1 directions,
 49 N preload) by continuation from the preloaded equilibrium and compares the
 main motion with the reference data of ``vertebra_model/reference``.
 """
@@ -16,14 +16,15 @@ from typing import Any
 
 import numpy as np
 
-from spinehil.errors import InputError, ParameterError
-from spinehil.units import split_key, to_si
+from spinehil.core.errors import InputError, ParameterError
+from spinehil.core.units import split_key, to_si
+from vertebra_model import reference_path
 from vertebra_model.model import LOAD_POINTS, Segment
 from vertebra_model.parameters import LIGAMENT_NAMES
 from vertebra_model.statics import Equilibrium, load_curve, solve_equilibrium
 
-PROTOCOL_DIR = Path(__file__).resolve().parent.parent / "protocols"
-REFERENCE_FILE = Path(__file__).parent / "reference" / "moroney_1988.toml"
+REFERENCE_FILE = reference_path("moroney_1988")
+LOAD_CASES_FILE = reference_path("moroney_1988_load_cases")
 LOAD_KEYS = {"Fx": ("force", 0), "Fy": ("force", 1), "Fz": ("force", 2),
              "Mx": ("moment", 0), "My": ("moment", 1), "Mz": ("moment", 2)}
 MOTIONS = ("x", "y", "z", "phix", "phiy", "phiz")
@@ -63,7 +64,7 @@ class LoadCase:
 
 
 @dataclass
-class Protocol:
+class LoadCases:
     name: str
     point: str
     steps: int
@@ -72,13 +73,13 @@ class Protocol:
     cases: list[LoadCase] = field(default_factory=list)
 
 
-def load_protocol(path: str | Path = PROTOCOL_DIR / "moroney_1988.toml") -> Protocol:
-    """Read and check a load-case protocol file; a bad field raises naming it."""
+def load_cases(path: str | Path = LOAD_CASES_FILE) -> LoadCases:
+    """Read and check a static load-case file (Moroney 1988 by default); a bad field raises naming it."""
     where = str(path)
     try:
         tree = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"{where}: cannot read protocol: {exc}") from None
+        raise InputError(f"{where}: cannot read load cases: {exc}") from None
     allowed = {"name", "point", "steps", "preload", "cases"}
     for k in tree:
         if k not in allowed:
@@ -104,7 +105,7 @@ def load_protocol(path: str | Path = PROTOCOL_DIR / "moroney_1988.toml") -> Prot
         cases.append(LoadCase(name, F, M, main))
     if not cases:
         raise InputError(f"{where}: no [[cases]]")
-    return Protocol(tree.get("name", Path(path).stem), point, steps, pF, pM, cases)
+    return LoadCases(tree.get("name", Path(path).stem), point, steps, pF, pM, cases)
 
 
 def load_reference(path: Path = REFERENCE_FILE) -> dict[str, dict[str, Any]]:
@@ -159,7 +160,7 @@ def load_dict(F: np.ndarray, M: np.ndarray) -> dict[str, float]:
             "Mx_Nm": float(M[0]), "My_Nm": float(M[1]), "Mz_Nm": float(M[2])}
 
 
-def run_case(segment: Segment, protocol: Protocol, case: LoadCase, preload: Equilibrium,
+def run_case(segment: Segment, protocol: LoadCases, case: LoadCase, preload: Equilibrium,
              ref: dict[str, Any] | None) -> dict[str, Any]:
     """One load case by continuation from the preloaded equilibrium; the result as a dict."""
     base = segment.load(protocol.preload_force, protocol.preload_moment, protocol.point)
@@ -197,10 +198,10 @@ def run_case(segment: Segment, protocol: Protocol, case: LoadCase, preload: Equi
     return out
 
 
-def validate(segment: Segment, protocol: Protocol | None = None,
+def validate(segment: Segment, protocol: LoadCases | None = None,
              reference: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """All cases of a protocol for one segment; the JSON-shaped result."""
-    protocol = protocol or load_protocol()
+    protocol = protocol or load_cases()
     reference = reference if reference is not None else load_reference()
     t0 = time.perf_counter()
     unloaded = solve_equilibrium(segment, segment.load(np.zeros(3), np.zeros(3), protocol.point))

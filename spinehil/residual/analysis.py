@@ -354,7 +354,7 @@ def analyse(base: Baseline, data_channels: dict, fit_fraction: float = FIT_FRACT
                                      f"the sensor's own (errors in variables): not searched"}
             del chans[k]
     if not chans:
-        from spinehil.errors import InputError
+        from spinehil.core.errors import InputError
         raise InputError("every output channel's prediction is dominated by the noise of the measured "
                          "inputs (errors in variables); the data cannot support an answer")
     before = {k: c.r.copy() for k, c in chans.items()}

@@ -3,7 +3,7 @@
 Saved as TOML (units in the keys). For an actuator it is a copy of the
 identified model's file (``actuator_N.toml``) with ``[[augment]]`` tables
 appended, so :meth:`ActuatorModel.load` (identification, control,
-``load_models``) reads it as before, and the residual analysis (``spinehil
+``platform_ctrl.actuator_model.load_identified``) reads it as before, and the residual analysis (``spinehil
 residual --models FILE``) predicts with the effects applied. For the
 vertebra and the platform it is a file of ``[[augment]]`` tables beside a
 ``[meta] base`` naming the model.
@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from spinehil.errors import InputError, ParameterError
-from spinehil.files import write_text
+from spinehil.core.errors import InputError, ParameterError
+from spinehil.core.files import write_text
 from spinehil.residual.effects import EFFECTS, input_transform
-from spinehil.units import split_key
+from spinehil.core.units import split_key
 
 
 def apply_input(transforms: list, u: np.ndarray, dt: float, channels: dict) -> tuple[np.ndarray, np.ndarray | None]:
@@ -50,7 +50,7 @@ def apply_output(corrections: list, yhat: np.ndarray, ctx: dict) -> np.ndarray:
 def load_augmentation(path: str | Path) -> dict | None:
     """The ``[[augment]]`` tables of a model file: {channel: {"input": [(name, h)],
     "output": [(name, h, coef)]}}, or None if it has none."""
-    from spinehil.paramfile import load_toml
+    from spinehil.core.paramfile import load_toml
     tree = load_toml(Path(path))
     items = tree.get("augment")
     if items is None:
@@ -128,7 +128,7 @@ def save_augmented(path: str | Path, kind: str, effects: list[dict], base_files:
 
 
 def check_kind(path: str | Path, kind: str) -> None:
-    from spinehil.paramfile import load_toml
+    from spinehil.core.paramfile import load_toml
     meta = load_toml(Path(path)).get("meta", {})
     if meta.get("kind", kind) != kind:
         raise InputError(f"{path}: an augmented {meta.get('kind')} model, not a {kind} model")

@@ -30,11 +30,10 @@ from typing import Callable
 
 import numpy as np
 
-from spinehil.errors import InputError
+from platform_ctrl import IDENTIFIED_DIR
+from spinehil.core.errors import InputError
 from spinehil.residual.data import POSE, WRENCH, Dataset
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_MODELS = ROOT / "platform_ctrl" / "params" / "identified"
 
 
 def smooth_derivative(x: np.ndarray, dt: float) -> np.ndarray:
@@ -128,7 +127,7 @@ def build(kind: str, data: Dataset, models: str | Path | None = None, facets: st
 # ------------------------------------------------------------------ actuator
 
 def actuator_model_file(models: str | Path | None, i: int) -> Path:
-    base = Path(models) if models else DEFAULT_MODELS
+    base = Path(models) if models else IDENTIFIED_DIR
     f = base if base.is_file() else base / f"actuator_{i}.toml"
     if not f.exists():
         raise InputError(f"no actuator model for actuator {i}: {f} does not exist "
@@ -193,7 +192,7 @@ def _ctx(t, x, v, yhat, yfeat) -> dict:
 
 def _vertebra(data: Dataset, facets: str) -> Baseline:
     from vertebra_model.model import Segment
-    from vertebra_model.parameters import bryant_matrix
+    from spinehil.core.spatial import bryant_matrix
     from vertebra_model.statics import solve_equilibrium
     seg = Segment(facets=facets)
     # DECISION: the prediction sees the raw pose, so that its noise stays white in the
@@ -230,7 +229,7 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
 def _platform(data: Dataset) -> Baseline:
     from platform_ctrl import kinetostatics as ks
     from platform_ctrl.geometry import load_platform
-    from spinehil.nodes import G
+    from spinehil.hil.nodes import G
     g = load_platform()
     s = np.stack([data[f"s{i}"] for i in range(1, 7)], axis=1)
     Q = np.stack([data[f"Q{i}"] for i in range(1, 7)], axis=1)

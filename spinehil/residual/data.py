@@ -2,15 +2,15 @@
 
 Formats (``load``):
 
-- a channel CSV (:mod:`spinehil.channels`: a header of ``name [unit]``);
+- a channel CSV (:mod:`spinehil.core.channels`: a header of ``name [unit]``);
 - a recording of this project (``.mcap``; the run key ``run.key`` beside it,
-  or ``key_file``), exported through :func:`spinehil.recorder.export_csv`;
+  or ``key_file``), exported through :func:`spinehil.hil.recorder.export_csv`;
 - a MATLAB ``.mat`` file (the thesis's rig recorded with dSPACE/Simulink):
   either one variable per channel plus a string variable ``units`` holding
   the CSV header (``"t [s],u1 [V],..."``), or a matrix ``data`` (samples x
   channels) with a string/cell variable ``header`` of ``name [unit]`` entries.
 
-Channels and units are those of :mod:`spinehil.channels` (``[kPa]``, ``[m]``,
+Channels and units are those of :mod:`spinehil.core.channels` (``[kPa]``, ``[m]``,
 ``[rad]`` ... are converted); an unknown channel or unit is an error naming it.
 Row k of a valve voltage ``u{i}`` holds the command applied during the sample
 interval ending at t_k (as the recorder's export and the identification
@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from spinehil.channels import Channels, parse_header, read_csv
-from spinehil.errors import InputError
-from spinehil.units import split_key
+from spinehil.core.channels import Channels, parse_header, read_csv
+from spinehil.core.errors import InputError
+from spinehil.core.units import split_key
 
 MIN_SAMPLES = 1000          # fewer cannot be split into fitting and held-out blocks
 MIN_DURATION_S = 5.0
@@ -74,7 +74,7 @@ def load(path: str | Path, key_file: str | Path | None = None) -> Channels:
 def _load_recording(path: Path, key_file) -> Channels:
     import tempfile
 
-    from spinehil.recorder import export_csv, read_key_file
+    from spinehil.hil.recorder import export_csv, read_key_file
     kf = Path(key_file) if key_file else path.parent / "run.key"
     key = read_key_file(kf) if kf.exists() else b""
     with tempfile.TemporaryDirectory() as tmp:

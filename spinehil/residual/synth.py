@@ -1,7 +1,7 @@
 """Synthetic test data for the residual analysis: model-consistent records plus hidden effects.
 
 Two generators produce what a test rig would record, as channel name -> numpy
-array in SI units (the vocabulary of :mod:`spinehil.channels`), and a
+array in SI units (the vocabulary of :mod:`spinehil.core.channels`), and a
 separate ``truth`` dict saying what was injected (hand only the channels to
 the tool under test):
 
@@ -18,24 +18,23 @@ Effects are given by name, with optional parameters:
 ``effects=["drift", ("transport_delay", {"delay_s": 0.02})]`` (a comma
 separated string works too). They are implemented physically in the
 simulated plant or sensor (a delayed valve, a Dahl friction state, a Maxwell
-element ...), not as regression features. :func:`spinehil.channels.write_csv`
-writes a record as a human-unit channel CSV that :func:`spinehil.channels.read_csv` reads.
+element ...), not as regression features. :func:`spinehil.core.channels.write_csv`
+writes a record as a human-unit channel CSV that :func:`spinehil.core.channels.read_csv` reads.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 from numba import njit
 
+from platform_ctrl import IDENTIFIED_DIR
 from platform_ctrl.actuator_model import GAMMA, S_SCALE_M, ActuatorModel, grid_cell
 from platform_ctrl.control_kernels import _horner
-from spinehil.errors import InputError, SolverError
+from spinehil.core.errors import InputError, SolverError
 
-IDENTIFIED_DIR = Path(__file__).resolve().parents[2] / "platform_ctrl" / "params" / "identified"
 
 ACTUATOR_RATE_HZ = 1000.0
 ACTUATOR_SUBSTEPS = 10                   # 0.1 ms Euler steps per 1 ms sample
@@ -443,7 +442,8 @@ def pose_from_displacement(d, params=None) -> tuple[np.ndarray, np.ndarray]:
     vertebra channels): p = r_K6_K5 + (x, y, z), R = Rx(phix) Ry(phiy) Rz(phiz) R0
     with the neutral pose r_K6_K5, R0 of the parameter set (default the thesis's).
     """
-    from vertebra_model.parameters import bryant_matrix, load_params
+    from spinehil.core.spatial import bryant_matrix
+    from vertebra_model.parameters import load_params
     params = load_params() if params is None else params
     d = np.asarray(d, dtype=float)
     return bryant_matrix(d[3:]) @ params.R_K6_K5, params.r_K6_K5 + d[:3]
@@ -644,7 +644,7 @@ def platform_data(effects=(), duration_s: float = 60.0, seed: int = 0, noise: bo
     (:data:`PLATFORM_NOISE`). Returns (channels, truth)."""
     from platform_ctrl import kinetostatics as ks
     from platform_ctrl.geometry import load_platform
-    from spinehil.nodes import G
+    from spinehil.hil.nodes import G
     fx = parse_effects(effects, PLATFORM_EFFECTS)
     g = load_platform()
     dt = 0.01

@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from spinehil.errors import InputError, ParameterError
-from spinehil.files import write_atomic
-from spinehil.units import UNITS, parse_finite, split_key
+from spinehil.core.errors import InputError, ParameterError
+from spinehil.core.files import write_atomic
+from spinehil.core.units import UNITS, parse_finite, split_key
 
-# unit conversions beyond spinehil.units for channels
+# unit conversions beyond spinehil.core.units for channels
 _EXTRA_UNITS = {"V": ("voltage", 1.0), "mV": ("voltage", 1e-3)}
 _CHANNEL_DIMENSIONS = [
     (re.compile(r"^t$"), "time"),
@@ -158,7 +158,7 @@ def write_csv(channels: Mapping[str, Iterable[float]], path: str | Path) -> None
 
     Header ``t [s],u1 [V],p1 [bar],s1 [mm],Q1 [N]`` (pose in mm and deg,
     forces in N, moments in Nm), columns in the dict's order; readable by
-    :func:`spinehil.channels.read_csv` (which converts back to SI). Resolution:
+    :func:`spinehil.core.channels.read_csv` (which converts back to SI). Resolution:
     1e-5 s, 1e-6 V, 1e-7 bar, 1e-7 mm, 1e-7 deg, 1e-5 N, 1e-7 Nm. Unknown
     channels, unequal lengths or non-finite samples are an :class:`InputError`.
     """

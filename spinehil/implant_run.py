@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
+from spinehil.core.spatial import so3_log
 
 DEG = np.pi / 180.0
 AXES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
@@ -37,8 +38,7 @@ LOAD_WINDOW_S = 0.012
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
-    from platform_ctrl.plant import _log_so3
-    return _log_so3(np.ascontiguousarray(R))
+    return so3_log(np.ascontiguousarray(R))
 
 
 def _c5_in_c6(pose: np.ndarray, R_0K5: np.ndarray, p_0K5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,8 +78,8 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     implant's motion and load share at the extremes with the static predictions."""
     from platform_ctrl import kinetostatics as ks
     from platform_ctrl.plant import Effects
-    from spinehil import lockstep
-    from spinehil.protocol import load_protocol
+    from spinehil.hil import lockstep
+    from spinehil.hil.protocol import load_protocol
     from vertebra_model.implants import implanted_equilibrium, intact_equilibrium
     from vertebra_model.model import Segment
 

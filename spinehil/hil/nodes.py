@@ -3,8 +3,8 @@
 Each node consumes encoded messages (``on_<stream>(payload, now)``) and, when
 its time comes (``tick(now)``), returns the messages it publishes as
 ``[(stream, payload)]``. The same objects run in lockstep in one process
-(:mod:`spinehil.lockstep`) and as real-time processes over Zenoh
-(:mod:`spinehil.realtime`). ``now`` is the node's clock [s]: run time in
+(:mod:`spinehil.hil.lockstep`) and as real-time processes over Zenoh
+(:mod:`spinehil.hil.realtime`). ``now`` is the node's clock [s]: run time in
 lockstep, wall time since the run's start in real time.
 
 Frames (docs/interfaces.md): the platform carries the lower jig half with C6,
@@ -37,10 +37,9 @@ from numba import njit
 
 from platform_ctrl import kinetostatics as ks
 from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
-from platform_ctrl.plant import _log_so3
-from spinehil.errors import InputError
-from spinehil.messages import FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Message
-from vertebra_model import kernels as vkernels
+from spinehil.core.errors import InputError
+from spinehil.core.spatial import cross, so3_exp, so3_log
+from spinehil.hil.messages import FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Message
 
 G = 9.81
 # Virtual coupling (ModelNode.target): N/m x3, Nm/rad x3, and its damping ratio
@@ -121,21 +120,16 @@ def _decode(codec: Codec, payload: bytes, kind: str, counters: Counters) -> Mess
     return msg
 
 
-def cross3(a, b) -> np.ndarray:
-    """a x b for 3-vectors (np.cross costs ~10 us per call; the model node calls it per cycle)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 @njit(cache=True)
 def _tcp_to_K5(x, twist, p_EE0, R_0K5, p_0K5):
     """TCP displacement x [m, rad] and TCP twist [m/s, rad/s, K0] -> (R of the TCP in K0,
     R_K6_K5, p_K6_K5 [m], K5's twist seen from K6 [m/s, rad/s, K6 axes])."""
-    R = ks._exp_so3(np.ascontiguousarray(x[3:]))
+    R = so3_exp(np.ascontiguousarray(x[3:]))
     p = p_EE0 + x[:3]
     d = p_0K5 - p
     v, om = twist[:3], twist[3:]
     # K5 is fixed, K6 moves with the TCP: the motion of K5 seen from K6
-    vd = v + vkernels.cross(om, d)
+    vd = v + cross(om, d)
     tw = np.empty(6)
     tw[:3] = -(R.T @ vd)
     tw[3:] = -(R.T @ om)
@@ -147,7 +141,7 @@ def _K5_to_tcp(w5, R, p65):
     """A wrench on C5 [N, Nm about K5, K6 axes] -> minus it (on C6, the platform) about
     the TCP (the K6 origin) in K0 axes: the reaction on the platform."""
     F, M = w5[:3], w5[3:]
-    M6 = M + vkernels.cross(p65, F)
+    M6 = M + cross(p65, F)
     out = np.empty(6)
     out[:3] = -(R @ F)
     out[3:] = -(R @ M6)
@@ -231,7 +225,7 @@ class ReplayRigNode:
     period = 1e-3
 
     def __init__(self, path, codec: Codec):
-        from spinehil.channels import read_csv
+        from spinehil.core.channels import read_csv
         c = read_csv(path)
         need = [f"{k}{i}" for k in "Qps" for i in range(1, 7)]
         missing = [n for n in ["t"] + need if n not in c]
@@ -427,7 +421,7 @@ class ModelNode:
         ~170 Hz (the 3 ms hose delay) with the legs off their targets by 18 N, 0.7 Nm."""
         if self.share_centre is None:
             return q
-        R_v = ks._exp_so3(np.ascontiguousarray(q))
+        R_v = so3_exp(np.ascontiguousarray(q))
         return np.concatenate([self.centre_f - R_v @ self.share_centre - self.g.p_EE0, q])
 
     def _generalized(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -440,8 +434,8 @@ class ModelNode:
         """The generalized force on q of the wrench W at x_v(q) (see :meth:`_generalized`)."""
         if self.share_centre is None:
             return W
-        R_v = ks._exp_so3(np.ascontiguousarray(q))
-        return W[3:] - cross3(R_v @ self.share_centre, W[:3])
+        R_v = so3_exp(np.ascontiguousarray(q))
+        return W[3:] - cross(R_v @ self.share_centre, W[:3])
 
     def _tangent_column(self, j: int) -> None:
         """Column j of K_t = -dg/dq at the virtual C6 (central differences)."""
@@ -478,7 +472,7 @@ class ModelNode:
         g(q) + K_c,rot (theta - q) = 0 with g the moment of W(x_v) about the centre.
         """
         R, p = ks.pose_matrix(pose)
-        x = np.concatenate([p - self.g.p_EE0, _log_so3(np.ascontiguousarray(R))])
+        x = np.concatenate([p - self.g.p_EE0, so3_log(np.ascontiguousarray(R))])
         art = self.share_centre is not None
         x_q = x[3:] if art else x                  # the measured pose in the coordinates q
         K_c = self.K_c[3:] if art else self.K_c
@@ -689,7 +683,7 @@ class ControllerNode:
         dt = max(msg.t_sample - self.t_sample, 1e-4) if self.t_sample else 1e-3
         a = 0.2                                   # ~5 ms filter of the finite-difference twist
         v = (new[:3] - self.pose[:3]) / dt
-        omega = _log_so3(np.ascontiguousarray(R @ R_prev.T)) / dt     # [rad/s], K0
+        omega = so3_log(np.ascontiguousarray(R @ R_prev.T)) / dt     # [rad/s], K0
         self.twist = (1 - a) * self.twist + a * np.concatenate([v, omega])
         self.pose, self.t_sample = new, msg.t_sample
         self.t_pose_ns = time.time_ns()

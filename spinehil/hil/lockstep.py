@@ -15,9 +15,10 @@ from typing import Callable
 
 import numpy as np
 
-from spinehil.errors import InputError
-from spinehil.messages import Codec
-from spinehil.nodes import ControllerNode, ModelNode, RigNode, SupervisorNode
+from spinehil.core.errors import InputError
+from spinehil.core.spatial import so3_log
+from spinehil.hil.messages import Codec
+from spinehil.hil.nodes import ControllerNode, ModelNode, RigNode, SupervisorNode
 
 
 class Bus:
@@ -76,15 +77,15 @@ class Lockstep:
 
     def swap_rig(self, rig) -> None:
         """Replace the rig node between two ticks (e.g. the simulator by a replay that
-        takes over its stream: :class:`~spinehil.nodes.ReplayRigNode` with ``takeover``)."""
+        takes over its stream: :class:`~spinehil.hil.nodes.ReplayRigNode` with ``takeover``)."""
         self.bus.routes["valves"] = [rig.on_valves]
         self.rig = rig
 
     def run_recording_sensors(self, seconds: float, path) -> np.ndarray:
         """Run ``seconds`` and write the 18 sensor channels the controller received, with
         their sample times, as a channel CSV (a source for
-        :class:`~spinehil.nodes.ReplayRigNode`). Returns the rows [t, Q1..6, p1..6, s1..6] (SI)."""
-        from spinehil.channels import write_csv
+        :class:`~spinehil.hil.nodes.ReplayRigNode`). Returns the rows [t, Q1..6, p1..6, s1..6] (SI)."""
+        from spinehil.core.channels import write_csv
         rows = []
         for _ in range(int(round(seconds / self.dt))):
             self.tick()
@@ -124,7 +125,7 @@ def build(protocol, mode: str | None = None, facets: str = "cylinder", controlle
     """
     from platform_ctrl.geometry import load_platform
     from platform_ctrl.plant import Effects, PlatformRig
-    from spinehil.cli import load_models
+    from platform_ctrl.actuator_model import load_identified
 
     mode = mode or protocol.mode
     codec = Codec(key)
@@ -140,7 +141,7 @@ def build(protocol, mode: str | None = None, facets: str = "cylinder", controlle
     else:
         spec = specimen if specimen is not None else specimen_of(protocol)
     rig = PlatformRig(g, spec, effects=effects, seed=seed, carry_weight=mode != "wrench")
-    models = load_models(None) if models is None else models
+    models = load_identified() if models is None else models
     sup = SupervisorNode(protocol, codec, mode)
     limits = getattr(protocol, "limits", None)
     ctrl = ControllerNode(g, models, codec, controller, limits=limits, expect_noise=effects.sensors)
@@ -217,7 +218,7 @@ class ImplantSpecimen:
     name = "implant"
 
     def __init__(self, implant, geometry, zeta_min: float = 0.05):
-        from spinehil.nodes import reference_K5
+        from spinehil.hil.nodes import reference_K5
         self.implant = implant
         self.R_0K5, self.p_0K5 = reference_K5(geometry)
         self.p_ref = geometry.p_EE0.copy()
@@ -244,10 +245,9 @@ class ImplantSpecimen:
     def _w(self, x: np.ndarray, tcp_twist: np.ndarray | None = None) -> np.ndarray:
         """The implant's wrench on the platform (C6 side) at TCP displacement x [m, rad]
         and TCP twist [m/s, rad/s, K0] (None: static), at the TCP, K0 axes."""
-        from spinehil.nodes import wrench_on_tcp
+        from spinehil.hil.nodes import wrench_on_tcp
         return wrench_on_tcp(self.implant.wrench, x, tcp_twist, self.p_ref, self.R_0K5, self.p_0K5)
 
     def update(self, R, p, twist):
-        from platform_ctrl.plant import _log_so3
-        x = np.concatenate([p - self.p_ref, _log_so3(np.ascontiguousarray(R @ self.R_ref.T))])
+        x = np.concatenate([p - self.p_ref, so3_log(np.ascontiguousarray(R @ self.R_ref.T))])
         return self._w(x) + self.K @ x

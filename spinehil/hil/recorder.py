@@ -2,7 +2,7 @@
 
 One recording per run. Each Zenoh key expression the recorder sees is an MCAP
 channel (topic = the key, e.g. ``spinehil/sim/sensors``) whose messages are the
-payloads exactly as published (:mod:`spinehil.messages`, message encoding
+payloads exactly as published (:mod:`spinehil.hil.messages`, message encoding
 :data:`ENCODING`); each message type has a schema whose data is a JSON
 description of its binary layout (:func:`layout_schema`). ``log_time`` is the
 receive time [ns], ``publish_time`` the sender's ``t_send_ns`` [ns] and
@@ -21,11 +21,11 @@ filled by the Zenoh callback).
 
 Command line::
 
-    python -m spinehil.recorder --rig sim --out DIR [--key-file PATH]   # record until SIGTERM/SIGINT
-    python -m spinehil.recorder info FILE [--key-file PATH]
-    python -m spinehil.recorder csv FILE OUT.csv [--key-file PATH]      # + OUT_desired.csv
-    python -m spinehil.recorder foxglove FILE OUT.mcap [--key-file PATH] # JSON copy for Foxglove
-    python -m spinehil.recorder repair FILE OUT.mcap    # complete copy of a killed recording
+    python -m spinehil.hil.recorder --rig sim --out DIR [--key-file PATH]   # record until SIGTERM/SIGINT
+    python -m spinehil.hil.recorder info FILE [--key-file PATH]
+    python -m spinehil.hil.recorder csv FILE OUT.csv [--key-file PATH]      # + OUT_desired.csv
+    python -m spinehil.hil.recorder foxglove FILE OUT.mcap [--key-file PATH] # JSON copy for Foxglove
+    python -m spinehil.hil.recorder repair FILE OUT.mcap    # complete copy of a killed recording
 """
 
 from __future__ import annotations
@@ -49,11 +49,11 @@ from typing import Iterator
 
 import numpy as np
 
-from spinehil.errors import InputError, SpinehilError
-from spinehil.files import write_atomic
-from spinehil.messages import HEADER, LAYOUTS, MAGIC, TAG_LEN, VERSION, Codec, Message, body_size, keys
+from spinehil.core.errors import InputError, SpinehilError
+from spinehil.core.files import write_atomic
+from spinehil.hil.messages import HEADER, LAYOUTS, MAGIC, TAG_LEN, VERSION, Codec, Message, body_size, keys
 
-ENCODING = "spinehil-v1"                  # MCAP message encoding: spinehil.messages, version 1
+ENCODING = "spinehil-v1"                  # MCAP message encoding: spinehil.hil.messages, version 1
 SCHEMA_ENCODING = "spinehil-layout-json"  # MCAP schema encoding: JSON description of a layout
 PROFILE = "spinehil"
 FLUSH_INTERVAL_S = 0.05                   # wall time between flushes (issue: <= 100 ms)
@@ -122,7 +122,7 @@ def key_fingerprint(key: bytes) -> str:
 
 
 def read_key_file(path: str | Path | None) -> bytes:
-    """The run key: the file's bytes without surrounding whitespace (as spinehil.realtime
+    """The run key: the file's bytes without surrounding whitespace (as spinehil.hil.realtime
     reads it); no file -> b"" (no authentication)."""
     if not path:
         return b""
@@ -155,7 +155,7 @@ class Recorder:
     values that are not strings are stored as JSON. The recorder adds
     ``start_time`` (ISO 8601, UTC), ``start_time_ns``, ``git_commit`` (if not
     given and available), ``format``, ``flush_interval [s]`` and ``authenticated``;
-    the units table is its own metadata record ``spinehil.units``. ``key`` (optional) is only used for a
+    the units table is its own metadata record ``spinehil.core.units``. ``key`` (optional) is only used for a
     fingerprint in the metadata and to count messages whose tag is bad.
 
     ``flush_interval`` [s, wall time]: the longest time a message stays in
@@ -214,7 +214,7 @@ class Recorder:
             meta["run_key_fingerprint"] = key_fingerprint(key)
         self.metadata = meta
         self._w.add_metadata("spinehil.run", meta)
-        self._w.add_metadata("spinehil.units", units_table())
+        self._w.add_metadata("spinehil.core.units", units_table())
         self.flush()
 
     @staticmethod
@@ -331,14 +331,14 @@ class RecorderSink:
     """The recorder as a sink of the HIL runner's messages.
 
     ``on_message(topic, payload, now_ns)``: ``topic`` is a key expression
-    (``spinehil/sim/sensors``) or a stream name of :func:`spinehil.messages.keys`
+    (``spinehil/sim/sensors``) or a stream name of :func:`spinehil.hil.messages.keys`
     (``"sensors"``, ``"wrench"``, ...) of ``rig`` (default: the recording's rig,
     else ``sim``); ``now_ns``: receive time [ns] (default: wall clock now).
     Call ``flush_if_due()`` from the runner's loop at least every 50 ms even
     when no message comes, and ``close()`` at the end.
 
     Called as ``sink(stream, payload, now_s)`` it is a tap of the lockstep bus
-    (:mod:`spinehil.lockstep`, ``bus.taps.append(sink)``): ``log_time`` is then the
+    (:mod:`spinehil.hil.lockstep`, ``bus.taps.append(sink)``): ``log_time`` is then the
     recording's start (wall clock) plus the run time ``now_s`` [s], and it flushes
     when due on every call.
     """
@@ -630,7 +630,7 @@ def desired_path_of(csv_path: str | Path) -> Path:
 
 def export_csv(recording_path: str | Path, csv_path: str | Path, key: bytes = b"",
                rig: str | None = None, desired_path: str | Path | None = None) -> dict:
-    """Export a recording to channel CSV files (:mod:`spinehil.channels` names and units).
+    """Export a recording to channel CSV files (:mod:`spinehil.core.channels` names and units).
 
     One row per sensor sample, ``t [s]`` = its ``t_sample``. Measured file
     (``csv_path``): ``u1..u6 [V]`` (latest valve command with t_sample < t, i.e.
@@ -789,7 +789,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
 
     path = recording_path(out, rig)
     meta = {"rig": rig, **(metadata or {})}
-    from spinehil.realtime import zenoh_config
+    from spinehil.hil.realtime import zenoh_config
     with zenoh.open(zenoh_config(listen, connect, zenoh_mode)) as session:
         rec = Recorder(path, meta, key=key, flush_interval=flush_interval, fsync=fsync)
         sub = session.declare_subscriber(f"spinehil/{rig}/**", zenoh.handlers.FifoChannel(queue))
@@ -827,7 +827,7 @@ def _parse_meta(items: list[str]) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m spinehil.recorder", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m spinehil.hil.recorder", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd")
     r = sub.add_parser("record", help="record spinehil/<rig>/** until SIGTERM/SIGINT (the default)")
     r.add_argument("--rig", default="sim")
@@ -883,7 +883,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(json.dumps(export_foxglove(args.recording, args.output, key), indent=2))
     except SpinehilError as exc:
-        print(f"spinehil.recorder: error: {exc}", file=sys.stderr)
+        print(f"spinehil.hil.recorder: error: {exc}", file=sys.stderr)
         return 2
     return 0
 

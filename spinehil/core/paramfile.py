@@ -3,11 +3,11 @@
 One home for reading human-facing data files (PyBaMM/pvlib style): a file is
 a tree of tables whose keys are ``"name [unit]"``; a schema names every
 section and key with its dimension; loading converts to SI and raises
-:class:`~spinehil.errors.ParameterError` naming the file, section and key for
+:class:`~spinehil.core.errors.ParameterError` naming the file, section and key for
 an unknown or misspelled key (with a suggestion), a missing or wrong unit, a
 non-finite or non-numeric value, a missing key or section.
 
-Schema values: a dimension name of :mod:`spinehil.units` (a number with a
+Schema values: a dimension name of :mod:`spinehil.core.units` (a number with a
 unit), ``None`` (a dimensionless number, no unit allowed), ``("vec", dim)`` or
 ``("vec", dim, n)`` (a list of n numbers, default 3), a tuple of strings (one
 of them), ``str`` (any string). Section names may hold ``*`` wildcards.
@@ -25,8 +25,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from spinehil.errors import ParameterError
-from spinehil.units import split_key, to_si
+from spinehil.core.errors import ParameterError
+from spinehil.core.units import split_key, to_si
 
 
 def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, dict[str, Any]]:

@@ -1,7 +1,7 @@
 """Start, watch and stop one HIL run over Zenoh (``spinehil demo``, ``spinehil run``).
 
-The processes (each ``python -m spinehil.realtime NODE`` or
-``python -m spinehil.recorder``) get a fresh run token (a random HMAC key in a
+The processes (each ``python -m spinehil.hil.realtime NODE`` or
+``python -m spinehil.hil.recorder``) get a fresh run token (a random HMAC key in a
 0600 file in the run folder), the supervisor listens on a free loopback port
 and the others connect to it. The supervisor starts the protocol once every
 process of the run has declared its liveliness token. This process shows the
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spinehil.errors import InputError
-from spinehil.messages import STATES, Codec, keys
+from spinehil.core.errors import InputError
+from spinehil.hil.messages import STATES, Codec, keys
 
 
 # SCHED_FIFO priorities of a run with rt_priority: the force loop first, then the rig's
@@ -62,8 +62,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     the recorder runs niced (:data:`NICE`). ``router``: the processes in zenoh client mode
     through a router process (the several-hosts configuration of docs/interfaces.md, here
     on loopback) instead of peer to peer."""
-    from spinehil.lockstep import implant_name
-    from spinehil.protocol import load_protocol
+    from spinehil.hil.lockstep import implant_name
+    from spinehil.hil.protocol import load_protocol
     proto = load_protocol(protocol_name)
     mode = mode or proto.mode
     implant = implant_name(proto, implant)
@@ -86,9 +86,9 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.time()
     if router:
-        procs["router"] = _spawn(["-m", "spinehil.realtime", "router", "--listen", ep], out / "router.log")
+        procs["router"] = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep], out / "router.log")
         time.sleep(0.3)
-    procs["supervisor"] = _spawn(["-m", "spinehil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
+    procs["supervisor"] = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
                                   *(["--zenoh-mode", "client", "--connect", ep] if router else ["--listen", ep]),
                                   "--protocol", protocol_name, "--mode", mode,
                                   "--expect", ",".join(alive_names[n] for n in names if n != "recorder"),
@@ -99,18 +99,18 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     time.sleep(0.3)
     for n in names:
         if n == "recorder":
-            args = ["-m", "spinehil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
+            args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
                     "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001"]
         elif n == "rig":
-            args = ["-m", "spinehil.realtime", "rig", *common, "--mode", mode, "--effects", effects,
+            args = ["-m", "spinehil.hil.realtime", "rig", *common, "--mode", mode, "--effects", effects,
                     "--implant", implant, *rt[n]]
             if replay:
                 args += ["--replay", replay]
         elif n == "model":
-            args = ["-m", "spinehil.realtime", "model", *common, "--mode", mode, "--facets", facets,
+            args = ["-m", "spinehil.hil.realtime", "model", *common, "--mode", mode, "--facets", facets,
                     "--implant", implant, *rt[n]]
         else:
-            args = ["-m", "spinehil.realtime", n, *common, "--deadline-ms", str(deadline_ms), *rt[n]]
+            args = ["-m", "spinehil.hil.realtime", n, *common, "--deadline-ms", str(deadline_ms), *rt[n]]
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out)}
     if mode == "implant":
@@ -122,13 +122,13 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     summary["wall_s"] = time.time() - t_start
     summary["processes"] = {n: _report(out / f"{n}.log") for n in procs}
     summary.update(_summarise(out, key, proto))
-    from spinehil.files import write_json
+    from spinehil.core.files import write_json
     write_json(out / "summary.json", summary)
     return summary
 
 
 def _watch(procs, rig, key, ep, proto, progress: bool, timeout_s: float, procs_logs: dict) -> None:
-    from spinehil.realtime import session
+    from spinehil.hil.realtime import session
     codec = Codec(key)
     k = keys(rig)
     s = session(None, [ep])
@@ -213,7 +213,7 @@ def _report(log: Path) -> dict:
 
 def _summarise(out: Path, key: bytes, proto) -> dict:
     """Tracking of the target wrench, deadline misses and the safe state, from the recording."""
-    from spinehil.recorder import export_csv, read_recording
+    from spinehil.hil.recorder import export_csv, read_recording
     recs = sorted(out.glob("*.mcap"))
     if not recs:
         return {"recording": None, "error": "no recording was written"}

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinehil.errors import InputError
+from spinehil.core.errors import InputError
 
 MAGIC = b"SH"
 VERSION = 2               # 2: status gains target_age (docs/interfaces.md)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 
-from spinehil.errors import InputError, ParameterError
+from spinehil.core.errors import InputError, ParameterError
 
 # unit string -> (dimension, factor to SI)
 UNITS: dict[str, tuple[str, float]] = {

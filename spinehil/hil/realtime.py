@@ -1,6 +1,6 @@
 """The HIL nodes as real-time processes over Eclipse Zenoh (issue 5).
 
-Each process runs one node (:mod:`spinehil.nodes`) in a 1 kHz loop with
+Each process runs one node (:mod:`spinehil.hil.nodes`) in a 1 kHz loop with
 absolute-time scheduling (sleep to the next period; no busy-wait), polls its
 subscriptions and publishes what the node returns. The streams a node must
 answer at once wake its loop (zenoh's callback queues the payload and sets an
@@ -13,9 +13,9 @@ a router, docs/interfaces.md). Each process declares a liveliness token
 ``spinehil/<rig>/alive/<node>``; the supervisor watches them (a dead process)
 and every consumer checks its streams' deadlines (a stalled one).
 
-Run one by hand: ``python -m spinehil.realtime NODE --rig sim --key-file KEY
+Run one by hand: ``python -m spinehil.hil.realtime NODE --rig sim --key-file KEY
 [--protocol P] [--connect tcp/HOST:PORT] [--listen tcp/HOST:PORT] [--zenoh-mode client]``;
-``python -m spinehil.realtime router --listen tcp/HOST:PORT`` is a zenoh router for
+``python -m spinehil.hil.realtime router --listen tcp/HOST:PORT`` is a zenoh router for
 client-mode processes on several hosts.
 """
 
@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from spinehil.messages import Codec, keys
+from spinehil.hil.messages import Codec, keys
 
 DEFAULT_PORT = 7447
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
@@ -49,7 +49,7 @@ def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = No
     process meshes with the ones it connects to), client (through a router: it connects,
     listens on nothing) or router (a :func:`route` process; docs/interfaces.md)."""
     import zenoh
-    from spinehil.errors import InputError
+    from spinehil.core.errors import InputError
     if mode not in ZENOH_MODES:
         raise InputError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
     if mode == "client" and not connect:
@@ -75,7 +75,7 @@ def session(listen: list[str] | None = None, connect: list[str] | None = None, m
 
 def route(listen: list[str], connect: list[str] | None = None) -> int:
     """A Zenoh router in this process until SIGTERM/SIGINT: the hub that client-mode processes
-    on other hosts connect to (``python -m spinehil.realtime router --listen tcp/0.0.0.0:7447``);
+    on other hosts connect to (``python -m spinehil.hil.realtime router --listen tcp/0.0.0.0:7447``);
     ``connect``: other routers (one per site). It routes every key; it runs no node."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -206,7 +206,7 @@ def _stop_on_signals(loop: Loop) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m spinehil.realtime")
+    ap = argparse.ArgumentParser(prog="python -m spinehil.hil.realtime")
     ap.add_argument("node", choices=["rig", "controller", "model", "supervisor", "router"],
                     help="the node to run, or a zenoh router for client-mode processes")
     ap.add_argument("--rig", default="sim", help="rig name in the key expressions")
@@ -256,7 +256,7 @@ def _taking_over(node, sess, rig: str, codec: Codec, timeout_s: float = 5.0):
     ahead so that no sample of the new stream is older than one of the old. Read at
     the first tick, not at start-up: in between, the live clock moves on."""
     import zenoh
-    from spinehil.errors import InputError
+    from spinehil.core.errors import InputError
     sub = sess.declare_subscriber(keys(rig)["sensors"], zenoh.handlers.RingChannel(4))
     tick = node.tick
     t_end = time.time() + timeout_s
@@ -296,7 +296,7 @@ def _warm_up_controller(g, codec: Codec, models) -> None:
     """Run a throwaway controller on a throwaway rig for a few samples (numba caches,
     first-call costs) so that the real one meets its deadlines from the first sample."""
     from platform_ctrl.plant import Effects, PlatformRig
-    from spinehil import nodes
+    from spinehil.hil import nodes
     rig = nodes.RigNode(PlatformRig(g, effects=Effects.none()), codec)
     ctrl = nodes.ControllerNode(g, models, codec, "improved", expect_noise=False)
     for k in range(5):
@@ -356,7 +356,7 @@ def _pin(node: str) -> None:
 
 def _run(a, sess, codec: Codec) -> int:
     from platform_ctrl.geometry import load_platform
-    from spinehil import nodes
+    from spinehil.hil import nodes
     g = load_platform()
     if os.environ.get("SPINEHIL_PIN"):
         _pin(a.node)
@@ -365,7 +365,7 @@ def _run(a, sess, codec: Codec) -> int:
             node = nodes.ReplayRigNode(a.replay, codec)
         else:
             from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
-            from spinehil.lockstep import ImplantSpecimen, free_slot, implant_of
+            from spinehil.hil.lockstep import ImplantSpecimen, free_slot, implant_of
             eff = Effects.parse(a.effects)
             if a.mode == "implant":
                 spec = ImplantSpecimen(implant_of(name=a.implant), g)
@@ -378,8 +378,8 @@ def _run(a, sess, codec: Codec) -> int:
             node.tick = _taking_over(node, sess, a.rig, codec)
         loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])     # valves: at the next sample
     elif a.node == "controller":
-        from spinehil.cli import load_models
-        models = load_models(None)
+        from platform_ctrl.actuator_model import load_identified
+        models = load_identified()
         _warm_up_controller(g, codec, models)
         node = nodes.ControllerNode(g, models, codec, "improved",
                                     deadlines={"sensors": a.deadline_ms / 1e3, "wrench": a.deadline_ms / 1e3})
@@ -390,7 +390,7 @@ def _run(a, sess, codec: Codec) -> int:
         from vertebra_model.model import Segment
         mode = a.mode or "virtual"
         tissues = Segment(facets=a.facets) if mode == "virtual" else Segment(facets=a.facets, disc=False)
-        from spinehil.lockstep import share_axes_of
+        from spinehil.hil.lockstep import share_axes_of
         axes, centre = share_axes_of(a.implant)
         def make_node():
             return nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=axes, share_centre=centre)
@@ -400,7 +400,7 @@ def _run(a, sess, codec: Codec) -> int:
         loop = Loop(sess, a.rig, f"model-{a.facets}", {"pose": node.on_pose, "state": node.on_state},
                     ["wrench"], wake=("pose",))
     else:
-        from spinehil.protocol import load_protocol
+        from spinehil.hil.protocol import load_protocol
         proto = load_protocol(a.protocol or "demo")
         node = nodes.SupervisorNode(proto, codec, a.mode, status_deadline=max(0.05, 2 * a.deadline_ms / 1e3))
         node.arm()

@@ -6,7 +6,7 @@ must enforce, the specimen the simulated rig carries, what the run reports,
 and a load program: an optional preload ramped in first, then a list of
 segments (ramp, hold, step, ramp_hold, cycle, repeat), then an automatic
 unload ramp to zero. :func:`load_protocol` validates all of it before
-anything moves and raises :class:`~spinehil.errors.ParameterError` naming the
+anything moves and raises :class:`~spinehil.core.errors.ParameterError` naming the
 file, the field and what is wrong; the result is a :class:`Protocol` in SI
 units whose :meth:`Protocol.target` gives the wrench [N, Nm] at any time.
 
@@ -42,11 +42,11 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from spinehil.errors import InputError, ParameterError
-from spinehil.paramfile import suggest
-from spinehil.units import split_key, to_si
+import protocols
+from spinehil.core.errors import InputError, ParameterError
+from spinehil.core.paramfile import suggest
+from spinehil.core.units import split_key, to_si
 
-PROTOCOL_DIR = Path(__file__).resolve().parent.parent / "protocols"
 
 AXES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 AXIS_DIM = {"Fx": "force", "Fy": "force", "Fz": "force", "Mx": "moment", "My": "moment", "Mz": "moment"}
@@ -376,12 +376,12 @@ class _Reader:
 
 
 def _example_unit(dimension: str) -> str:
-    from spinehil.units import UNITS
+    from spinehil.core.units import UNITS
     return next(u for u, (d, _) in UNITS.items() if d == dimension)
 
 
 def _display_factor(unit: str) -> float:
-    from spinehil.units import UNITS
+    from spinehil.core.units import UNITS
     return 1.0 / UNITS[unit][1]
 
 
@@ -395,25 +395,17 @@ def platform_capability() -> np.ndarray:
 
 
 def available_protocols() -> list[str]:
-    """Names of the HIL protocol files shipped in protocols/ (static load-case files excluded)."""
-    out = []
-    for p in sorted(PROTOCOL_DIR.glob("*.toml")):
-        try:
-            tree = tomllib.loads(p.read_text())
-        except (OSError, tomllib.TOMLDecodeError):
-            continue
-        if "segment" in tree:
-            out.append(p.stem)
-    return out
+    """Names of the HIL protocol files shipped in protocols/."""
+    return protocols.names()
 
 
 def resolve_path(path_or_name: str | Path) -> Path:
     p = Path(path_or_name)
     if p.suffix == "" and not p.exists():
-        cand = PROTOCOL_DIR / f"{p.name}.toml"
+        cand = protocols.path(p.name)
         if not cand.exists():
             names = available_protocols()
-            raise ParameterError(f"no protocol {str(path_or_name)!r} in {PROTOCOL_DIR}"
+            raise ParameterError(f"no protocol {str(path_or_name)!r} in {protocols.DIR}"
                                  + suggest(p.name, names) + f"; available: {', '.join(names)}")
         return cand
     return p
