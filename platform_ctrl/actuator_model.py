@@ -39,6 +39,31 @@ P_SCALE_PA = 5e5
 # ------------------------------------------------------------------ compiled relations
 # (one home: the methods below and the improved controller's step call these)
 
+FILL, VENT, EITHER = 1, -1, 0     # valve_rate's branch: eq. 4.17, eq. 4.20, the one the valve follows
+
+
+@njit(cache=True)
+def valve_rate(k1, k2, k3, l2, l3, p, branch=EITHER, fill_gain=1.0):
+    """The fixed-stroke pressure rate f~1 [Pa/s] of eqs. 4.17/4.20 at pressure p [Pa].
+
+    k1 [Pa], k2 [1/s], k3 [Pa]: the increase family (eq. 4.31) and l2 [1/s],
+    l3 [Pa] the decrease family (eq. 4.33) at the valve's voltage. ``branch``
+    FILL: eq. 4.17, k2 (k1 + k3 - p); VENT: eq. 4.20, l2 (l3 - p); EITHER:
+    the one the valve follows, eq. 4.17 while its rate is positive, else eq.
+    4.20. ``fill_gain`` scales a positive rate (air from the supply: a supply
+    pressure other than the identification's); 1 leaves the law as identified.
+    """
+    if branch == FILL:
+        r = k2 * (k1 + k3 - p)
+    elif branch == VENT:
+        r = l2 * (l3 - p)
+    else:
+        r = k2 * (k1 + k3 - p)
+        if not r > 0.0:
+            r = l2 * (l3 - p)
+    return r * fill_gain if r > 0.0 else r
+
+
 @njit(cache=True)
 def grid_cell(Qg, npp, s0, ds, p0, dp, s, p):
     """Bilinear g(s, p) [N] and dg/dp [N/Pa] (at most -1e-9) on the grid Qg
@@ -79,8 +104,9 @@ def inverse_f1_k(ug, k, l, pdot, p):
     else 4.20) reaches pdot [Pa/s] first; saturates at the table's ends."""
     n = len(ug)
     r = np.empty(n)
+    branch = FILL if pdot >= 0.0 else VENT
     for j in range(n):
-        r[j] = k[1, j] * (k[0, j] + k[2, j] - p) if pdot >= 0.0 else l[1, j] * (l[2, j] - p)
+        r[j] = valve_rate(k[0, j], k[1, j], k[2, j], l[1, j], l[2, j], p, branch, 1.0)
     if pdot <= r[0]:
         return ug[0]
     if pdot >= r[n - 1]:
@@ -99,7 +125,7 @@ def inverse_f1_k(ug, k, l, pdot, p):
 def predict_pressure_k(ug, k, l, dvds_rev, vint_rev, V0, u, s, p0, dt, f1_gain, n_sub):
     """Eq. 4.21 integrated: p[k+1] = p[k] + dt (f~1(u[k], p) + f2(s, p) ds/dt) [Pa], explicit
     Euler in ``n_sub`` substeps per sample of dt [s], s [m] linear within a sample;
-    f~1 of eqs. 4.17/4.20 on the step tables (its rising branch scaled by f1_gain[k]),
+    f~1 of eqs. 4.17/4.20 on the step tables (:func:`valve_rate`; a rising rate scaled by f1_gain[k]),
     f2 = gamma p / V(s) dV/ds. Returns p at every sample (p[0] = p0)."""
     n = len(u)
     out = np.empty(n)
@@ -130,8 +156,7 @@ def predict_pressure_k(ug, k, l, dvds_rev, vint_rev, V0, u, s, p0, dt, f1_gain, 
             v = 0.0
             for c in vint_rev:
                 v = v * x + c
-            inc = k2 * (k1 + k3 - p)
-            f1 = inc * f1_gain[i] if inc > 0.0 else l2 * (l3 - p)
+            f1 = valve_rate(k1, k2, k3, l2, l3, p, EITHER, f1_gain[i])
             p = p + h * (f1 + GAMMA * p / (V0 + v) * d * sdot)
     return out
 
@@ -253,11 +278,10 @@ class ActuatorModel:
         return tuple(float(np.interp(u, ug, row)) for row in (*self.k, *self.l))
 
     def f1(self, u: float, p: float) -> float:
-        """Fixed-stroke pressure rate [Pa/s] at voltage u, pressure p: eq. 4.17 if it
-        rises (k2 (k1 + k3 - p) > 0), else eq. 4.20 (l2 (l3 - p))."""
+        """Fixed-stroke pressure rate [Pa/s] at voltage u [V], pressure p [Pa]: eq. 4.17 if it
+        rises (k2 (k1 + k3 - p) > 0), else eq. 4.20 (l2 (l3 - p)); :func:`valve_rate`."""
         k1, k2, k3, l1, l2, l3 = self.table(u)
-        inc = k2 * (k1 + k3 - p)
-        return inc if inc > 0.0 else l2 * (l3 - p)
+        return float(valve_rate(k1, k2, k3, l2, l3, float(p)))
 
     def f2(self, s: float, p: float) -> float:
         """Eq. 4.21's f2 / s_dot: gamma p / V(s) dV/ds [Pa/m] (relative p, as the thesis).
@@ -287,7 +311,7 @@ class ActuatorModel:
         """Pressure [Pa] the model predicts from the valve voltage u [V] and the stroke s [m]
         sampled every dt [s], from p0 [Pa]: eq. 4.21 (f~1 of eqs. 4.17/4.20 + f2 ds/dt)
         integrated open loop (:func:`predict_pressure_k`). ``f1_gain`` (per sample) scales
-        the filling branch (a supply-pressure change); default 1."""
+        a rising rate (air from the supply: a supply-pressure change); default 1."""
         u = np.ascontiguousarray(u_V, dtype=float)
         s = np.ascontiguousarray(s_m, dtype=float)
         g = np.ones(len(u)) if f1_gain is None else np.ascontiguousarray(f1_gain, dtype=float)

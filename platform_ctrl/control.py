@@ -24,6 +24,7 @@ from numba import njit
 
 from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.control_kernels import improved_step, pack
+from platform_ctrl.signals import Measurement
 
 log = logging.getLogger("spinehil.control")
 
@@ -55,12 +56,17 @@ class Limits:
     u_max: float = 10.0
     p_max: float = 6.0e5                # muscle rating (MAS-20, 6 bar) [Pa]
     load_cell: float = 1250.0           # Novatech F256 [N] (3.6)
-    stroke: float = 0.0215              # |s| beyond the +-20 mm strokes (+1.5 mm) [m]
+    stroke: float = 0.019               # |s| 1 mm inside the +-20 mm end stops [m]
     envelope_margin: float = 5.0        # inside eqs. 3.4/3.5 [N]
-    # identical consecutive samples that mean a frozen sensor: with the noise of
-    # section 3.6 spread over the 16-bit steps, 12 equal samples in a row happen
-    # by chance less than once in 1e9 samples on any channel (12 ms to detect)
+    # A frozen sensor: a force or pressure reading that stays bit-identical for frozen_samples
+    # while the leg's other reading (its pressure, its force) moves by more than frozen_moved_N /
+    # frozen_moved_Pa since (a still platform read by 16-bit converters may repeat a reading for
+    # many samples; a force moving 2 N under a pressure that reads the same does not happen), or
+    # every one of the 18 readings the same for frozen_frame_samples (a stuck acquisition).
     frozen_samples: int = 12
+    frozen_moved_N: float = 2.0
+    frozen_moved_Pa: float = 2.0e3      # 20 mbar, ~2 N through dQ/dp (Table 4.2)
+    frozen_frame_samples: int = 50
 
 
 def envelope(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -75,28 +81,42 @@ def _envelope_k(s):
 
 
 @njit(cache=True)
-def _all_within(Q, p, s, sat, F_T, last, same, track_frozen, frozen_n, p_max, stroke, load_cell, margin):
+def _all_within(Q, p, s, sat, F_T, last, same, anchor, track_frozen, frozen_n, moved, frame_n,
+                p_max, stroke, load_cell, margin):
     """True when every sensor and target is within the guard's limits: the compiled
     fast path of :meth:`Guard.check` (which words the first violation when it is not).
     Counts the identical consecutive samples of each channel in ``same`` (n, 3),
-    ``last`` (n, 3) holding the previous sample (NaN before the first), when
-    ``track_frozen``. Units as :meth:`Guard.check`."""
+    ``last`` (n, 3) holding the previous sample (NaN before the first) and ``anchor``
+    (n, 3) the leg's other reading (pressure for the force, force for the pressure) when
+    the channel's run of equal samples began, when ``track_frozen``; ``moved`` (3,): how
+    far that other reading must move for a run of ``frozen_n`` to mean a frozen sensor;
+    ``frame_n``: a run of every channel that means a stuck acquisition. Units as
+    :meth:`Guard.check`."""
     ok = True
+    least = 1 << 30
     for i in range(Q.shape[0]):
         for j in range(3):
             v = Q[i] if j == 0 else (p[i] if j == 1 else s[i])
             if not math.isfinite(v) or sat[i, j]:
                 ok = False
             if track_frozen:
-                same[i, j] = same[i, j] + 1 if v == last[i, j] else 0
+                other = p[i] if j == 0 else Q[i]
+                if v == last[i, j]:
+                    same[i, j] += 1
+                else:
+                    same[i, j] = 0
+                    anchor[i, j] = other
                 last[i, j] = v
-                if same[i, j] >= frozen_n:
+                least = min(least, same[i, j])
+                if j < 2 and same[i, j] >= frozen_n and abs(other - anchor[i, j]) > moved[j]:
                     ok = False
         if not math.isfinite(F_T[i]) or p[i] > p_max or abs(s[i]) > stroke or abs(Q[i]) > load_cell:
             ok = False
         pull, push = _envelope_k(s[i])
         if not (pull + margin <= F_T[i] <= push - margin) or abs(F_T[i]) > load_cell:
             ok = False
+    if track_frozen and least >= frame_n:
+        ok = False
     return ok
 
 
@@ -120,19 +140,21 @@ class Guard:
         self.Q_good = np.zeros(n)
         self._last = np.full((n, 3), np.nan)    # the previous sample (Q, p, s) of each actuator
         self._same = np.zeros((n, 3), np.int64)
+        self._anchor = np.zeros((n, 3))
         self.u_hold = np.full(n, 5.0)
         self._u_hist: list[np.ndarray] = []
         self.u_int = np.zeros(n)
         self.dt = 1e-3          # the guard runs every sample
 
-    def check(self, t: float, meas: dict, F_T: np.ndarray) -> str | None:
+    def check(self, t: float, meas: Measurement, F_T: np.ndarray) -> str | None:
         """The first violated limit as a message, or None."""
         lim = self.lim
-        Q, p, s = (np.ascontiguousarray(meas[k], float) for k in ("Q", "p", "s"))
-        sat = meas.get("saturated")
-        sat = np.zeros((len(Q), 3), bool) if sat is None else np.ascontiguousarray(sat, bool)
+        Q, p, s = (np.ascontiguousarray(x, float) for x in (meas.Q, meas.p, meas.s))
+        sat = np.ascontiguousarray(meas.saturation())
         F_T = np.ascontiguousarray(F_T, float)
-        if _all_within(Q, p, s, sat, F_T, self._last, self._same, self.expect_noise, lim.frozen_samples,
+        moved = np.array([lim.frozen_moved_Pa, lim.frozen_moved_N, np.inf])
+        if _all_within(Q, p, s, sat, F_T, self._last, self._same, self._anchor, self.expect_noise,
+                       lim.frozen_samples, moved, lim.frozen_frame_samples,
                        lim.p_max, lim.stroke, lim.load_cell, lim.envelope_margin):
             return None
         # something is out: name the first violation (the frozen counts are updated)
@@ -145,12 +167,16 @@ class Guard:
             self.bad_channel = (i, j)
             return f"actuator {i + 1}: {names[j]} sensor saturated at {_fmt(j, y[i, j])}"
         if self.expect_noise:
-            hit = np.argwhere(self._same >= lim.frozen_samples)
+            other = np.stack([p, Q, np.zeros_like(s)], axis=1)
+            hit = np.argwhere((self._same >= lim.frozen_samples) & (np.abs(other - self._anchor) > moved))
             if len(hit):
                 i, j = hit[0]
                 self.bad_channel = (int(i), int(j))
                 return (f"actuator {i + 1}: {names[j]} sensor frozen at {_fmt(j, y[i, j])} for "
-                        f"{self._same[i, j]} samples")
+                        f"{self._same[i, j]} samples while its {names[1 - j]} moved")
+            if self._same.min() >= lim.frozen_frame_samples:
+                self.bad_channel = (0, 0)
+                return f"every sensor frozen for {self._same.min()} samples (a stuck acquisition)"
         for i in np.nonzero(~np.isfinite(F_T))[0]:
             return f"actuator {i + 1}: target force {F_T[i]} is not a number"
         for i in np.nonzero(p > lim.p_max)[0]:
@@ -168,7 +194,7 @@ class Guard:
                         f"(eqs. 3.4/3.5, load cell {lim.load_cell:.0f} N)")
         return None
 
-    def filter(self, t: float, meas: dict, F_T: np.ndarray, u: np.ndarray | None) -> tuple[np.ndarray, bool]:
+    def filter(self, t: float, meas: Measurement, F_T: np.ndarray, u: np.ndarray | None) -> tuple[np.ndarray, bool]:
         """Pass a command through, or the safe command once a limit has tripped.
 
         The safe command holds each muscle at its last good pressure: from the
@@ -184,8 +210,8 @@ class Guard:
             if why is not None:
                 self.trip(t, why)
             else:
-                self.p_good = np.minimum(np.maximum(np.asarray(meas["p"], float), 0.0), self.lim.p_max)
-                self.Q_good = np.array(meas["Q"], float)
+                self.p_good = np.minimum(np.maximum(np.asarray(meas.p, float), 0.0), self.lim.p_max)
+                self.Q_good = np.array(meas.Q, float)
                 u_ok = np.minimum(np.maximum(u, self.lim.u_min), self.lim.u_max)
                 self._u_hist.append(u_ok)
                 if len(self._u_hist) > HOLD_HISTORY:
@@ -193,11 +219,11 @@ class Guard:
                 return u_ok, True
         return self._hold(meas), False
 
-    def _hold(self, meas: dict) -> np.ndarray:
+    def _hold(self, meas: Measurement) -> np.ndarray:
         """PI about the hold voltage on the pressure sensor, or on the force sensor
         where the pressure sensor is the faulty one, or open loop if neither is good."""
-        y = np.stack([np.asarray(meas[k], float) for k in ("Q", "p")], axis=1)
-        sat = np.asarray(meas.get("saturated", np.zeros((len(y), 3), bool)))
+        y = np.stack([np.asarray(meas.Q, float), np.asarray(meas.p, float)], axis=1)
+        sat = meas.saturation()
         good = np.isfinite(y) & ~sat[:, :2]
         if self.bad_channel is not None and self.bad_channel[1] < 2:
             good[self.bad_channel] = False
@@ -266,8 +292,8 @@ class ThesisController:
         self.integral = np.zeros(n)
         self.s_prev: np.ndarray | None = None
 
-    def step(self, t: float, meas: dict, F_T: np.ndarray) -> np.ndarray:
-        Q, p, s = meas["Q"], meas["p"], meas["s"]
+    def step(self, t: float, meas: Measurement, F_T: np.ndarray) -> np.ndarray:
+        Q, p, s = meas.Q, meas.p, meas.s
         s_hat = np.zeros_like(s) if self.s_prev is None else (s - self.s_prev) / self.dt   # (4.37)
         self.s_prev = np.array(s, float)
         u = np.empty(len(self.models))
@@ -335,9 +361,9 @@ class ImprovedController:
         self.started = False
         self.t_last = None
 
-    def reset_to(self, meas: dict) -> None:
-        self.st[:, 0] = np.asarray(meas["p"], float)
-        self.st[:, 3] = np.asarray(meas["s"], float)
+    def reset_to(self, meas: Measurement) -> None:
+        self.st[:, 0] = np.asarray(meas.p, float)
+        self.st[:, 3] = np.asarray(meas.s, float)
         self.started = True
 
     @property
@@ -348,7 +374,7 @@ class ImprovedController:
     def dp_I(self) -> np.ndarray:
         return self.st[:, 2].copy()
 
-    def step(self, t: float, meas: dict, F_T: np.ndarray, F_T_lead: np.ndarray | None = None) -> np.ndarray:
+    def step(self, t: float, meas: Measurement, F_T: np.ndarray, F_T_lead: np.ndarray | None = None) -> np.ndarray:
         """F_T: targets now; F_T_lead: the targets ``lead`` seconds ahead if known.
         One compiled call for all legs (:func:`platform_ctrl.control_kernels.improved_step`)."""
         # the actual period (a real-time process may run late): nominal dt on the first
@@ -358,8 +384,8 @@ class ImprovedController:
         if not self.started:
             self.reset_to(meas)
         F_goal = F_T if F_T_lead is None else F_T_lead
-        return improved_step(self.arr, self.st, self.gains_arr, np.asarray(meas["Q"], float),
-                             np.asarray(meas["p"], float), np.asarray(meas["s"], float),
+        return improved_step(self.arr, self.st, self.gains_arr, np.asarray(meas.Q, float),
+                             np.asarray(meas.p, float), np.asarray(meas.s, float),
                              np.asarray(F_T, float), np.asarray(F_goal, float), dt)
 
 
@@ -380,10 +406,10 @@ class PlatformForceControl:
         self.R, self.p = np.eye(3), geometry.p_EE0.copy()
         self.Jinv = ks.inverse_jacobian(geometry, self.R, self.p)     # J_EE^-1 at (R, p)
 
-    def pose(self, t: float, meas: dict) -> tuple[np.ndarray, np.ndarray]:
+    def pose(self, t: float, meas: Measurement) -> tuple[np.ndarray, np.ndarray]:
         try:
             self.R, self.p, _, self.Jinv = self.ks.forward_kinematics_jacobian(
-                self.g, self.g.rho_mid + np.asarray(meas["s"]), self.R, self.p)
+                self.g, self.g.rho_mid + np.asarray(meas.s), self.R, self.p)
         except Exception as exc:           # sensors that no pose explains
             if self.guard.reason is None:
                 self.guard.trip(t, f"forward kinematics of the measured strokes failed: {exc}")

@@ -8,13 +8,40 @@ legs; :func:`pack` builds them from the models.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from platform_ctrl.actuator_model import GAMMA, S_SCALE_M, grid_cell, inverse_f1_k, pressure_for_force_k
 
 
-def pack(models) -> tuple:
+class PackedModels(NamedTuple):
+    """n identified actuator models stacked for the compiled controller (SI; row i: actuator i).
+
+    A named tuple of floats and arrays, so a compiled kernel takes it as one argument
+    and reads its fields by name.
+    """
+
+    s0: float            # first stroke of the force grids [m]
+    ds: float            # stroke step of the grids [m]
+    p0: np.ndarray       # (n,) first pressure of each grid [Pa]
+    dp: float            # pressure step of the grids [Pa]
+    Qg: np.ndarray       # (n, n_s, n_p) g(s, p) on the grids [N], pressure rows padded at the end
+    npv: np.ndarray      # (n,) the number of real pressure columns of each grid
+    ug: np.ndarray       # (n, n_u) voltages of the step tables [V]
+    k: np.ndarray        # (n, 3, n_u) k1 [Pa], k2 [1/s], k3 [Pa] (eq. 4.31)
+    l: np.ndarray        # (n, 3, n_u) l1 [Pa], l2 [1/s], l3 [Pa] (eq. 4.33)
+    pm_s: np.ndarray     # (n, m) strokes of the buckling offset table [m]
+    pm_p: np.ndarray     # (n, m) the lowest trusted pressure there, p_offs(s) [Pa]
+    lo: np.ndarray       # (n,) lower end of p_range [Pa]
+    hi: np.ndarray       # (n,) upper end of p_range [Pa]
+    dv: np.ndarray       # (n, c) dV/ds coefficients in s / S_SCALE_M [m^2]
+    iv: np.ndarray       # (n, c + 1) V(s) - V0 coefficients in s / S_SCALE_M [m^3]
+    V0: np.ndarray       # (n,) V(s = 0) [m^3]
+
+
+def pack(models) -> PackedModels:
     """Stack the identified models into arrays for :func:`improved_step`."""
     for m in models:
         if m._grid is None:
@@ -41,7 +68,7 @@ def pack(models) -> tuple:
     dv = np.array([m.dVds_coef for m in models])
     iv = np.array([np.polynomial.polynomial.polyint(m.dVds_coef) * S_SCALE_M for m in models])
     V0 = np.array([m.V0 for m in models])
-    return (s0, ds, p0, dp, Qg, npv, ug, k, l, pm_s, pm_p, lo, hi, dv, iv, V0)
+    return PackedModels(float(s0), float(ds), p0, float(dp), Qg, npv, ug, k, l, pm_s, pm_p, lo, hi, dv, iv, V0)
 
 
 @njit(cache=True)
@@ -56,11 +83,18 @@ def _horner(c, x):
 def improved_step(arr, st, gains, Q, p, s, F_T, F_goal, dt):
     """One step of :class:`~platform_ctrl.control.ImprovedController` for all actuators.
 
+    arr: the models (:class:`PackedModels`); Q [N], p [Pa], s [m]: the measured
+    forces, pressures and strokes (n,); F_T, F_goal: the force targets now and
+    ahead [N]; dt: the step [s]. Eqs. 4.38 (p^T), 4.21 (f1 = pdot + f2 ds/dt)
+    and 4.36 (u from f1) with the pressure reference and integral correction.
+
     st (n, 7) state: p_ref, p_ref_dot, dp_I, s_f, s_dot, pT_prev, has_prev (0/1);
     gains: k_pressure, k_force_i, ref_bandwidth, rate_fraction, stroke_filter.
     Returns the valve voltages (n,).
     """
-    s0, ds, p0, dp, Qg, npv, ug, k, l, pm_s, pm_p, lo_, hi_, dv, iv, V0 = arr
+    s0, ds, p0, dp, Qg, npv = arr.s0, arr.ds, arr.p0, arr.dp, arr.Qg, arr.npv
+    ug, k, l, pm_s, pm_p, lo_, hi_ = arr.ug, arr.k, arr.l, arr.pm_s, arr.pm_p, arr.lo, arr.hi
+    dv, iv, V0 = arr.dv, arr.iv, arr.V0
     k_p, k_i, bw, frac, tau_s = gains[0], gains[1], gains[2], gains[3], gains[4]
     n = Q.shape[0]
     u = np.empty(n)
@@ -100,6 +134,6 @@ def improved_step(arr, st, gains, Q, p, s, F_T, F_goal, dt):
 
 def volume_k_check(arr, i: int, s: float) -> float:
     """V(s) of actuator i from the packed arrays (for the tests)."""
-    iv, V0 = arr[14], arr[15]
+    iv, V0 = arr.iv, arr.V0
     return float(V0[i] + np.polynomial.polynomial.polyval(s / S_SCALE_M, iv[i]))
 

@@ -24,6 +24,7 @@ from spinehil.core.errors import ParameterError
 from spinehil.core.paramfile import read_tables
 
 DEFAULT_SET = "hexaspine_2010"
+GRAVITY = 9.81                  # [m/s^2] standard gravity, along -z of K0
 WRENCH_KEYS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 POSE_KEYS = ("x", "y", "z", "phix", "phiy", "phiz")
 
@@ -84,6 +85,31 @@ class PlatformGeometry:
     def p_EE0(self) -> np.ndarray:
         """Neutral TCP position in K0 [m]."""
         return np.array([0.0, 0.0, self.z_P0 + self.h_EE])
+
+    @property
+    def inertia_diag(self) -> np.ndarray:
+        """The platform's principal moments of inertia about its COM [kg m^2] (I_xx, I_yy,
+        I_zz of the parameter file, KP axes)."""
+        return np.diag(self.inertia).copy()
+
+    @property
+    def mass_diag(self) -> np.ndarray:
+        """The platform's mass and inertia on the six pose coordinates [kg x3, kg m^2 x3]
+        (m, m, m, I_xx, I_yy, I_zz): the scale of a damper's critical value."""
+        return np.concatenate([np.full(3, self.mass), self.inertia_diag])
+
+    def weight_wrench(self, R: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
+        """The wrench the legs add to carry the platform's weight [N, Nm]: at the TCP, K0 axes.
+
+        F = (0, 0, m g) and M = r x F with r = R (com_P - h_EE e_z) the arm
+        from the TCP to the centre of mass (thesis 3.3: the TCP wrench is J^-T Q
+        minus this). ``R``: the platform's orientation in K0; ``p``: the TCP
+        position [m], which does not change the wrench about the TCP (accepted so
+        that a pose (R, p) can be passed as it is).
+        """
+        r = np.asarray(R, float) @ (self.com_P - np.array([0.0, 0.0, self.h_EE]))
+        W = self.mass * GRAVITY
+        return np.array([0.0, 0.0, W, r[1] * W, -r[0] * W, 0.0])
 
     def with_layout(self, layout: str) -> "PlatformGeometry":
         """The same platform with another offset-angle layout of the parameter file."""

@@ -35,6 +35,7 @@ import numpy as np
 
 from platform_ctrl import data_path
 from platform_ctrl.actuator_model import S_SCALE_M, ActuatorModel, ForcePolynomial, _design
+from platform_ctrl.signals import Measurement
 from spinehil.core.channels import read_csv, write_csv
 from spinehil.core.errors import InputError
 
@@ -52,9 +53,10 @@ U_REF_FALL_V = 8.0                         # reference before a pressure decreas
 # (eq. 4.26, F_s = -c (s_p + s)). Used only by the thesis's averaged F_m/p.
 SPRING_C_N_PER_M = 7e3
 SPRING_SP_M = -251.0 / 7e3
-# V0 (DECISION, docs/actuator_notes.md "Identification"): at s = +20 mm the
-# muscle is at its nominal length (3.6: 20 mm contraction at s = 0), a tube of
-# 20 mm bore x 250 mm; plus 15 cm^3 of hose (1 m, 4 mm bore) and fittings.
+# V0, which the records do not determine (only dV/ds; docs/actuator_notes.md
+# "Identification"): at s = +20 mm the muscle is at its nominal length (3.6: 20 mm
+# contraction at s = 0), a tube of 20 mm bore x 250 mm; plus 15 cm^3 of hose (1 m,
+# 4 mm bore) and fittings.
 V_REF_M3 = math.pi * 0.010 ** 2 * 0.250 + 15e-6
 S_REF_M = 0.02
 
@@ -103,23 +105,28 @@ class _Record:
         self.t = np.empty(n_samples)
         self.x = {c: np.empty((n_samples, n)) for c in "upsQ"}
 
-    def add(self, u: np.ndarray, meas: dict) -> None:
+    def add(self, u: np.ndarray, meas: Measurement) -> None:
+        """Append the command u [V] and the sample it produced."""
         k = self.k
-        self.t[k] = meas["t"]
-        self.x["u"][k], self.x["p"][k], self.x["s"][k], self.x["Q"][k] = u, meas["p"], meas["s"], meas["Q"]
+        self.t[k] = meas.t
+        self.x["u"][k], self.x["p"][k], self.x["s"][k], self.x["Q"][k] = u, meas.p, meas.s, meas.Q
         self.k += 1
 
-    def channels(self) -> dict[str, np.ndarray]:
+    def channels(self, csv_path: str | Path | None = None) -> dict[str, np.ndarray]:
+        """The record as channels t, u{i}, p{i}, s{i}, Q{i} (SI), also written to ``csv_path``
+        if given (:func:`spinehil.core.channels.write_csv`)."""
         out = {"t": self.t[:self.k].copy()}
         n = self.x["u"].shape[1]
         for i in range(n):
             for c in "upsQ":
                 out[f"{c}{i + 1}"] = self.x[c][:self.k, i].copy()
+        if csv_path:
+            write_csv(out, csv_path)
         return out
 
 
 def _bed_size(bed) -> int:
-    return int(np.asarray(bed.measure()["p"]).size)
+    return int(np.asarray(bed.measure().p).size)
 
 
 def _check_positive(name: str, value: float) -> float:
@@ -158,15 +165,12 @@ def psf_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.0,
         bed.set_stroke(s)
         for p_target in pressures_Pa:
             for _ in range(steps):
-                u = ctl(p_target, meas["p"])
+                u = ctl(p_target, meas.p)
                 meas = bed.step(u)
                 rec.add(u, meas)
         if progress:
             progress(f"p,s,F: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(strokes)})")
-    data = rec.channels()
-    if csv_path:
-        write_csv(data, csv_path)
-    return data
+    return rec.channels(csv_path)
 
 
 def voltage_step_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.5,
@@ -204,10 +208,7 @@ def voltage_step_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 
                         rec.add(uu, bed.step(uu))
         if progress:
             progress(f"voltage steps: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(plan)})")
-    data = rec.channels()
-    if csv_path:
-        write_csv(data, csv_path)
-    return data
+    return rec.channels(csv_path)
 
 
 # ------------------------------------------------------------------ reading a record

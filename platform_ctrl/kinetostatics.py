@@ -266,9 +266,9 @@ def joint_angles(g: PlatformGeometry, u: np.ndarray, R: np.ndarray) -> tuple[np.
     """Swaying angles [rad] of the spherical joints (leg against its neutral direction,
     in KP) and of the universal joints (in K0), (n, 6) each.
 
-    DECISION: each joint is mounted centred on the neutral leg direction
-    (mid-stroke, zero orientation); the 25 deg limit of 3.4 (5) applies to
-    the spherical joints.
+    Each joint is taken as mounted centred on the neutral leg direction
+    (mid-stroke, zero orientation; the thesis does not say, docs/platform.md);
+    the 25 deg limit of 3.4 (5) applies to the spherical joints.
     """
     u0 = g.u0
     u_P = np.einsum("nji,nkj->nki", R, u)   # R^T u in KP

@@ -5,8 +5,9 @@ Pure functions in SI units. Stroke s [m] is measured from the operating point
 is the relative muscle pressure; forces are positive when pushing (thesis
 4.3.1).
 
-The muscle model (DECISION, docs/actuator_notes.md): the force is affine in
-pressure above a threshold,
+The muscle model (chosen where the thesis gives only measurements; the
+reasons in docs/actuator_notes.md, "The muscle characteristic"): the force
+is affine in pressure above a threshold,
 
     F_m(s, p) = A(s) (p - p0(s)),  limited below at -F_b       [N]
 
@@ -38,7 +39,7 @@ import numpy as np
 from numba import njit
 
 S_NODES_M = (-0.02, 0.0, 0.02)   # where A and p0 are given
-BUCKLE_FORCE_N = 40.0            # compression the tube carries before it folds (DECISION)
+BUCKLE_FORCE_N = 40.0            # compression the tube carries before it folds (docs/actuator_notes.md)
 BUCKLE_WIDTH_N = 3.0             # softplus width of the fold
 RHO_OPERATING_M = 0.6455         # actuator length at s = 0 (thesis 3.3/3.6)
 MUSCLE_NOMINAL_LENGTH_M = 0.25   # MAS-20, 250 mm tube (thesis 3.6)

@@ -36,7 +36,9 @@ from numba import njit
 
 from platform_ctrl import muscle as mu, params_path
 from platform_ctrl import pneumatics as pn
+from platform_ctrl.geometry import GRAVITY, load_platform
 from platform_ctrl.kinetostatics import _legs
+from platform_ctrl.signals import Measurement
 from spinehil.core.spatial import so3_exp, so3_log
 from spinehil.core.errors import InputError
 from spinehil.core.paramfile import read_tables
@@ -453,7 +455,7 @@ class TestBed(_ActuatorBank):
     def stroke(self) -> np.ndarray:
         return self.mech[:, 0].copy()
 
-    def step(self, u_V) -> dict:
+    def step(self, u_V) -> Measurement:
         """Hold the valve set-points u_V [V] for one sample (1 ms); return the sensors."""
         u = self._check_u(u_V)
         self.Q, self.k = advance_testbed(self.P, self.X, self.buf, self.k, u, self.supply(self.time),
@@ -462,9 +464,10 @@ class TestBed(_ActuatorBank):
         self.u_last = u
         return self.measure()
 
-    def measure(self) -> dict:
+    def measure(self) -> Measurement:
+        """The sensors now (no time passes)."""
         Q, p, s, sat = self.sensors.sample(self.Q, self.p_rel, self.mech[:, 0])
-        return {"t": self.time, "Q": Q, "p": p, "s": s, "saturated": sat}
+        return Measurement(Q=Q, p=p, s=s, saturated=sat, t=self.time)
 
     def truth(self) -> dict:
         return {"Q": self.Q.copy(), "p": self.p_rel.copy(), "s": self.mech[:, 0].copy(),
@@ -490,16 +493,18 @@ class LinearSpecimen:
         return None
 
 
-def rigid_shaft(k_trans: float = 5e6, k_rot: float = 5e3, zeta: float = 0.02,
-                mass: float = 5.0, inertia: float = 0.03) -> LinearSpecimen:
+def rigid_shaft(k_trans: float = 5e6, k_rot: float = 5e3, zeta: float = 0.02, geometry=None) -> LinearSpecimen:
     """The thesis's chapter-5 junction: the platform fixed to the rack by a shaft.
 
-    DECISION: a stiff but finite shaft and rack, 5 kN/mm in translation and
-    5 kNm/rad in rotation (steel shaft, clamps and rack in series), 2 % damping.
+    A stiff but finite shaft and rack (steel shaft, clamps and rack in series;
+    the thesis gives no figure, docs/actuator_notes.md): ``k_trans`` [N/m] in
+    translation, ``k_rot`` [Nm/rad] in rotation, damped at ``zeta`` of critical
+    against the platform's mass and inertia (``geometry``, default the
+    parameter file's: :attr:`~platform_ctrl.geometry.PlatformGeometry.mass_diag`).
     """
-    K = np.diag([k_trans] * 3 + [k_rot] * 3)
-    D = np.diag([2 * zeta * math.sqrt(k_trans * mass)] * 3 + [2 * zeta * math.sqrt(k_rot * inertia)] * 3)
-    return LinearSpecimen(K, D, "shaft")
+    m = (load_platform() if geometry is None else geometry).mass_diag
+    k = np.array([k_trans] * 3 + [k_rot] * 3)
+    return LinearSpecimen(np.diag(k), np.diag(2 * zeta * np.sqrt(k * m)), "shaft")
 
 
 class C5C6Specimen(LinearSpecimen):
@@ -507,10 +512,12 @@ class C5C6Specimen(LinearSpecimen):
 
     Each sample the model's wrench at the measured TCP displacement from the
     clamp pose is the affine term, and K (its tangent at the clamp pose, by
-    central differences) carries it across the substeps.
+    central differences) carries it across the substeps. D: ``zeta_D`` of
+    critical against the platform's mass and inertia (``geometry``, default
+    the parameter file's), for the jig's structural damping.
     """
 
-    def __init__(self, segment, R_ref: np.ndarray, p_ref: np.ndarray, zeta_D: float = 0.05):
+    def __init__(self, segment, R_ref: np.ndarray, p_ref: np.ndarray, zeta_D: float = 0.05, geometry=None):
         from vertebra_model.statics import solve_equilibrium
         self.seg = segment
         eq = solve_equilibrium(segment, segment.load(np.zeros(3), np.zeros(3)))   # the unloaded pose
@@ -523,7 +530,8 @@ class C5C6Specimen(LinearSpecimen):
             d[j] = h
             K[:, j] = -(self._w(d) - self._w(-d)) / (2 * h)
         K = 0.5 * (K + K.T)
-        D = 2 * zeta_D * np.sqrt(np.abs(np.diag(K)) * np.array([5, 5, 5, 0.03, 0.03, 0.03]))
+        # zeta_D of critical against the platform's mass and inertia (the jig's structural damping)
+        D = 2 * zeta_D * np.sqrt(np.abs(np.diag(K)) * (load_platform() if geometry is None else geometry).mass_diag)
         super().__init__(K, np.diag(D), "c5c6")
 
     def _w(self, x: np.ndarray) -> np.ndarray:
@@ -546,16 +554,15 @@ class PlatformRig(_ActuatorBank):
 
     def __init__(self, geometry=None, specimen: LinearSpecimen | None = None, truth: dict | None = None,
                  effects: Effects = Effects(), seed: int = 0, carry_weight: bool = False):
-        from platform_ctrl.geometry import load_platform
         super().__init__(6, truth, effects, seed)
         g = load_platform() if geometry is None else geometry
         self.g = g
-        self.specimen = rigid_shaft() if specimen is None else specimen
+        self.specimen = rigid_shaft(geometry=g) if specimen is None else specimen
         self.rho_op = g.rho_mid
         R0, p0 = np.eye(3), g.p_EE0
         self.R_ref, self.p_ref = R0, p0
         self.geo = np.concatenate([g.a.ravel(), g.b.ravel(), [g.h_EE], g.com_P, [g.mass],
-                                   g.inertia.ravel(), [self.rho_op, -9.81]])
+                                   g.inertia.ravel(), [self.rho_op, -GRAVITY]])
         self.st = np.concatenate([p0, R0.ravel(), np.zeros(6)])
         self._hold_table = None
         self.spec = np.concatenate([p0, R0.ravel(), np.zeros(6), self.specimen.K.ravel(),
@@ -563,9 +570,7 @@ class PlatformRig(_ActuatorBank):
         Q0 = np.zeros(6)
         if carry_weight:     # the legs start carrying the platform (nothing else holds it)
             from platform_ctrl.kinetostatics import leg_forces
-            c = p0 + g.com_P - np.array([0.0, 0.0, g.h_EE])
-            F = np.array([0.0, 0.0, g.mass * 9.81])
-            Q0 = leg_forces(g, R0, p0, np.concatenate([F, np.cross(c - p0, F)]))
+            Q0 = leg_forces(g, R0, p0, g.weight_wrench(R0, p0))
         for i in range(6):
             m = self.P[i]
             self.X[i, X_P] = pn.P_ATM + (mu.spring_force_k(m, 0.0) - Q0[i]) / mu.area_k(m, 0.0) + mu.threshold_k(m, 0.0)
@@ -593,7 +598,7 @@ class PlatformRig(_ActuatorBank):
         R, p = self.pose()
         return _legs(R, p, self.g.a, self.g.b, self.g.h_EE)[1] - self.rho_op
 
-    def step(self, u_V) -> dict:
+    def step(self, u_V) -> Measurement:
         """Hold the six valve set-points [V] for one sample (1 ms); return the 18 sensors."""
         u = self._check_u(u_V)
         R, p = self.pose()
@@ -606,9 +611,10 @@ class PlatformRig(_ActuatorBank):
         self.u_last = u
         return self.measure()
 
-    def measure(self) -> dict:
+    def measure(self) -> Measurement:
+        """The 18 sensors now (no time passes)."""
         Q, p, s, sat = self.sensors.sample(self.Q, self.p_rel, self.strokes())
-        return {"t": self.time, "Q": Q, "p": p, "s": s, "saturated": sat}
+        return Measurement(Q=Q, p=p, s=s, saturated=sat, t=self.time)
 
     def truth(self) -> dict:
         R, p = self.pose()

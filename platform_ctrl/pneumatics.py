@@ -14,7 +14,7 @@ Pure functions in SI units (absolute pressures where the physics needs them):
 * :class:`Spool`: the spool as a second-order lag of the set-point
   (limit frequency 95 Hz, REFERENCE_DATA.md), a thin stateful wrapper.
 
-DECISION (ARCHITECTURE.md item 6): 5 V is the valve centre (Festo). Below it
+The valve centre is 5 V (Festo; ARCHITECTURE.md item 6, docs/actuator_notes.md). Below it
 the muscle port is open to exhaust, above it to supply; around the centre both
 metering edges pass a little air (the leak balance of the closed centre, up
 to 20 l/min), so that a set-point between about 3.4 V and 6.4 V holds a

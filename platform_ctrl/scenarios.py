@@ -1,6 +1,7 @@
 """The thesis's force-control experiments on the simulated rig, and their metrics.
 
-Scenarios (DECISIONS where the thesis is silent are argued in docs/actuator_notes.md):
+Scenarios (where the thesis is silent the choice and its reasons are in docs/actuator_notes.md,
+"Scenarios"):
 
 | name | rig | target |
 |---|---|---|
@@ -32,7 +33,7 @@ import numpy as np
 from platform_ctrl import kinetostatics as ks
 from platform_ctrl import muscle as mu
 from platform_ctrl.actuator_model import ActuatorModel
-from platform_ctrl.control import Guard, ImprovedController, PlatformForceControl, ThesisController
+from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
 from platform_ctrl.plant import Effects, PlatformRig, TestBed
 from spinehil.core.errors import InputError
 
@@ -152,7 +153,10 @@ def run_scenario(scn: Scenario, controller: str, models: list[ActuatorModel], ef
         rig = PlatformRig(effects=effects, seed=seed)
         g = rig.g
     ctrl = _make_controller(controller, models, scn)
-    guard = Guard(models, expect_noise=effects.sensors)
+    # the test bed clamps the muscle at its set stroke (thesis 4.4: -20 mm for Fig. 4.34): its guard
+    # bounds the stroke 1.5 mm about that, the platform's guard 1 mm inside the legs' end stops
+    limits = Limits(stroke=abs(scn.stroke) + 0.0015) if scn.rig == "actuator" else Limits()
+    guard = Guard(models, limits, expect_noise=effects.sensors)
     pfc = PlatformForceControl(g, ctrl, guard) if g is not None else None
     n_ctrl = max(1, int(round(ctrl.dt / SAMPLE_S)))
     lead = getattr(getattr(ctrl, "g", None), "lead", 0.0)
@@ -194,7 +198,7 @@ def run_scenario(scn: Scenario, controller: str, models: list[ActuatorModel], ef
             u, _ = guard.filter(t, meas, F_cmd, u_new)
         meas = rig.step(u)
         rec["ideal"][kk], rec["cmd"][kk] = F_ideal, F_cmd
-        rec["Q"][kk], rec["Qt"][kk], rec["p"][kk], rec["u"][kk] = meas["Q"], rig.Q, meas["p"], u
+        rec["Q"][kk], rec["Qt"][kk], rec["p"][kk], rec["u"][kk] = meas.Q, rig.Q, meas.p, u
         if progress and kk % report_every == 0:
             print(f"\r  {scn.name} [{controller}] {100 * kk / N:3.0f} %", end="", file=sys.stderr, flush=True)
     if progress:

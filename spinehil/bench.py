@@ -164,9 +164,11 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
     import sys
 
     from platform_ctrl.plant import LinearSpecimen
-    from spinehil.hil import lockstep
-    from spinehil.hil.nodes import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
+    from spinehil.hil.assembly import build
+    from spinehil.hil.coupling import ARTICULATING_COUPLING_NM_PER_RAD, COUPLING_STIFFNESS
+    from spinehil.hil.lockstep import Lockstep
     from spinehil.hil.protocol import available_protocols, load_protocol
+    from spinehil.hil.specimens import specimen_of
 
     from spinehil.core.errors import InputError
     from spinehil.hil.messages import MODES
@@ -183,11 +185,11 @@ def bench_stability(names: list[str] | None = None, scales=(1.0, 2.0, 4.0), prog
         for sc in scales:
             proto = load_protocol(name)
             if proto.mode == "wrench":
-                spec = lockstep.specimen_of(proto)
-                ls = lockstep.build(proto, specimen=LinearSpecimen(spec.K * sc, spec.D, spec.name))
+                spec = specimen_of(proto)
+                ls = Lockstep(build(proto.mode, proto, specimen=LinearSpecimen(spec.K * sc, spec.D, spec.name)))
             else:
-                ls = lockstep.build(proto)
-                ls.model.K_c = ls.model.K_c * sc
+                ls = Lockstep(build(proto.mode, proto))
+                ls.model.coupling.K_c = ls.model.coupling.K_c * sc
             ls.sup.arm()
             ls.sup.start(0.0)
             t0 = time.perf_counter()

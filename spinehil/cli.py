@@ -18,6 +18,10 @@ from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_json  # noqa: F401  (re-exported)
 
 
+# |--load| at most: far beyond any load on a cervical segment, well inside finite arithmetic
+LOAD_BOUND = {"force": 1e4, "moment": 1e3}     # [N], [Nm]
+
+
 def parse_load_arg(text: str) -> tuple[list[float], list[float]]:
     """``"Fx=0,Fy=0,Fz=-49,Mx=0,My=1.8,Mz=0"`` (N, Nm) -> (force, moment); names bad fields."""
     from spinehil.core.paramfile import suggest
@@ -36,8 +40,8 @@ def parse_load_arg(text: str) -> tuple[list[float], list[float]]:
         if name in seen:
             raise InputError(f"--load: {name} given twice")
         seen.add(name)
-        x = parse_finite(value, f"--load: {name}", " (N or Nm, no unit suffix)")
         dim, i = LOAD_KEYS[name]
+        x = parse_finite(value, f"--load: {name}", " (N or Nm, no unit suffix)", bound=LOAD_BOUND[dim])
         (F if dim == "force" else M)[i] = x
     if not seen:
         raise InputError("--load: no components given")
@@ -47,6 +51,19 @@ def parse_load_arg(text: str) -> tuple[list[float], list[float]]:
 def _params(args) -> Any:
     from vertebra_model.parameters import load_params
     return load_params(args.params)
+
+
+def _json_out(path: str | Path | None, data: Any, label: str | None = "json") -> None:
+    """Write DATA as JSON to PATH (atomically) if a path is given, and say where (``label: path``)."""
+    if path:
+        write_json(path, data)
+        if label:
+            print(f"{label}: {path}")
+
+
+def _machine(m: dict, python: bool = False) -> str:
+    """The benchmarks' first line: ``machine: <processor>, <n> cpus[, Python <version>]``."""
+    return f"machine: {m['processor']}, {m['cpus']} cpus" + (f", Python {m['python']}" if python else "")
 
 
 # ------------------------------------------------------------------ commands
@@ -91,9 +108,7 @@ def cmd_validate(args) -> int:
     if args.plot:
         write_atomic(args.plot, lambda tmp: plot([results[fm] for fm in variants], tmp))
         print(f"plot: {args.plot}")
-    if args.json:
-        write_json(args.json, primary)
-        print(f"json: {args.json}")
+    _json_out(args.json, primary)
     return 0
 
 
@@ -127,37 +142,48 @@ def cmd_solve(args) -> int:
     print(f"{eq.iterations} Newton iterations, {eq.load_steps} load step(s), relative residual {eq.residual:.1e}")
     for w in out.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
-    if args.json:
-        write_json(args.json, out)
-        print(f"json: {args.json}")
+    _json_out(args.json, out)
     return 0
 
 
 def cmd_bench(args) -> int:
-    if args.target == "platform":
-        return _bench_platform(args)
-    if args.target == "control":
-        return _bench_control(args)
-    if args.target == "loop":
-        return _bench_loop(args)
-    if args.target == "stability":
-        from spinehil.bench import bench_stability
-        res = bench_stability(modes=tuple(args.modes.split(",")))
-        print(f"virtual coupling K_c = {res['coupling_N_per_m_Nm_per_rad']} (N/m x3, Nm/rad x3), "
-              f"{res['articulating_coupling_Nm_per_rad']:g} Nm/rad for an articulating implant; lockstep, all effects")
-        for name, r in res["protocols"].items():
-            runs = ", ".join(f"x{x['scale']:g} {'stable' if x['stable'] else 'unstable at %.2f s' % x['ran_s']}"
-                             for x in r["runs"])
-            print(f"  {name:24s} {r['mode']:8s} {r['scaled']:10s} margin >= {r['margin']:g}  ({runs})")
-        if args.json:
-            write_json(args.json, res)
-            print(f"json: {args.json}")
-        return 0
+    run = {"model": _bench_model, "platform": _bench_platform, "control": _bench_control,
+           "loop": _bench_loop, "stability": _bench_stability, "faults": _bench_faults}[args.target]
+    return run(args)
+
+
+def _bench_faults(args) -> int:
+    """Every fault and attack of docs/interfaces.md over Zenoh (spinehil.bench_faults)."""
+    from spinehil.bench_faults import bench_faults
+    res = bench_faults(None if not args.cases else [c.strip() for c in args.cases.split(";")],
+                       deadline_ms=args.deadline_ms)
+    n_pass = sum(bool(r.get("passed")) for r in res["cases"])
+    print(f"{n_pass} of {len(res['cases'])} cases meet the targets (safe hold <= 20 ms, wrench within 5 N / "
+          f"0.5 Nm for 10 s; attacks change nothing); {res['measured']} measured; deadline {res['deadline_ms']:g} ms")
+    _json_out(args.json, res)
+    return 0 if res["passed"] else 1
+
+
+def _bench_stability(args) -> int:
+    from spinehil.bench import bench_stability
+
+    res = bench_stability(modes=tuple(args.modes.split(",")))
+    print(f"virtual coupling K_c = {res['coupling_N_per_m_Nm_per_rad']} (N/m x3, Nm/rad x3), "
+          f"{res['articulating_coupling_Nm_per_rad']:g} Nm/rad for an articulating implant; lockstep, all effects")
+    for name, r in res["protocols"].items():
+        runs = ", ".join(f"x{x['scale']:g} {'stable' if x['stable'] else 'unstable at %.2f s' % x['ran_s']}"
+                         for x in r["runs"])
+        print(f"  {name:24s} {r['mode']:8s} {r['scaled']:10s} margin >= {r['margin']:g}  ({runs})")
+    _json_out(args.json, res)
+    return 0
+
+
+def _bench_model(args) -> int:
     from spinehil.bench import bench_model
 
     res = bench_model(n_wrench=args.n)
     t = res["targets"]
-    print(f"machine: {res['machine']['processor']}, {res['machine']['cpus']} cpus, Python {res['machine']['python']}")
+    print(_machine(res["machine"], python=True))
     print(f"wrench(pose, twist): median {res['wrench_us_median']:.1f} us, p99 {res['wrench_us_p99']:.1f} us "
           f"(target <= {t['wrench_us_median']:.0f} us median)")
     print(f"Newton equilibrium FLX 1.8 Nm + 49 N: median {res['equilibrium_ms_median']:.2f} ms, "
@@ -168,9 +194,7 @@ def cmd_bench(args) -> int:
           f"pose difference {res['relaxation_pose_difference_max']:.1e})")
     print(f"speedup Newton vs relaxation: {res['speedup_vs_relaxation']:.0f}x (thesis: ~250x vs MADYMO)")
     print(f"peak memory: {res['peak_memory_MiB']:.0f} MiB")
-    if args.json:
-        write_json(args.json, res)
-        print(f"json: {args.json}")
+    _json_out(args.json, res)
     return 0
 
 
@@ -179,15 +203,12 @@ def _bench_platform(args) -> int:
 
     res = bench_platform()
     t = res["targets"]
-    print(f"machine: {res['machine']['processor']}, {res['machine']['cpus']} cpus, Python {res['machine']['python']}; "
-          f"layout {res['layout']}")
+    print(f"{_machine(res['machine'], python=True)}; layout {res['layout']}")
     print(f"IK + J_EE + J^T w per cycle: median {res['ik_jacobian_us_median']:.1f} us, "
           f"p99 {res['ik_jacobian_us_p99']:.1f} us (target <= {t['ik_jacobian_us_median']:.0f} us)")
     print(f"forward kinematics, warm start: median {res['fk_us_median']:.1f} us, p99 {res['fk_us_p99']:.1f} us, "
           f"{res['fk_iterations']} iterations, error {res['fk_error_m']:.1e} m (target <= {t['fk_us_median']:.0f} us)")
-    if args.json:
-        write_json(args.json, res)
-        print(f"json: {args.json}")
+    _json_out(args.json, res)
     return 0
 
 
@@ -221,7 +242,7 @@ def _bench_loop(args) -> int:
              "sample_to_valve_us_p99": res.get("sample_to_valve_us_p99"),
              "bare_1kHz_loop_beside_the_run": floor_res,
              "targets": {"latency_us_p50": 300, "latency_us_p99": 1000, "deadline_miss_fraction": 0.001}}
-    print(f"machine: {m['processor']}, {m['cpus']} cpus; {out}")
+    print(f"{_machine(m)}; {out}")
     print(f"pose-to-valve latency: p50 {bench['latency_us_p50']:.0f} us (target <= 300), "
           f"p99 {bench['latency_us_p99']:.0f} us (target <= 1000)")
     print(f"control periods > 2 ms: {100 * bench['deadline_miss_fraction']:.2f} % (target <= 0.1 %); "
@@ -235,9 +256,7 @@ def _bench_loop(args) -> int:
     if floor_res:
         print(f"a bare 1 kHz sleep loop beside the run: {100 * floor_res['miss_fraction']:.2f} % of periods "
               f"> 2 ms, {floor_res['gaps_over_10ms']} gaps > 10 ms, longest {floor_res['gap_ms_max']:.0f} ms")
-    if args.json:
-        write_json(args.json, bench)
-        print(f"json: {args.json}")
+    _json_out(args.json, bench)
     return 0
 
 
@@ -257,12 +276,10 @@ def _bench_control(args) -> int:
     models = load_identified(args.models)
     res = bench_control(models, names, short=args.short, effects_spec=args.effects, seed=args.seed,
                         plot_dir=args.plot)
-    print(f"machine: {res['machine']['processor']}, {res['machine']['cpus']} cpus; truth-plant effects: "
+    print(f"{_machine(res['machine'])}; truth-plant effects: "
           f"{res['effects']}; seed {res['seed']}{'; SHORT runs' if args.short else ''}")
     print(format_control(res))
-    if args.json:
-        write_json(args.json, res)
-        print(f"json: {args.json}")
+    _json_out(args.json, res)
     if args.plot:
         print(f"plots: {args.plot}/")
     return 0
@@ -294,25 +311,38 @@ def format_control(res: dict) -> str:
     return "\n".join(lines)
 
 
+def cmd_conformance(args) -> int:
+    """Check a foreign rig, model or controller process against docs/interfaces.md over Zenoh:
+    one PASS/FAIL line per check; exit 0 only if every check passes."""
+    from spinehil.hil.conformance import conformance, format_results
+    from spinehil.hil.messages import parse_run_id
+    from spinehil.hil.transport import read_key
+
+    res = conformance(args.target, read_key(args.key_file), parse_run_id(args.run_id) if args.run_id else None,
+                      args.listen, args.connect, args.zenoh_mode, args.rig, args.deadline_ms, args.duration,
+                      args.wait, args.fault, say=lambda msg: print(msg, flush=True))
+    print(format_results(res))
+    _json_out(args.json, res)
+    return 0 if res["passed"] else 1
+
+
 def cmd_implant_test(args) -> int:
     from spinehil.implant_run import format_implant_test, implant_test
     res = implant_test(args.protocol, args.implant, args.effects, progress=False)
     print(format_implant_test(res))
-    if args.json:
-        from spinehil.core.files import write_json
-        write_json(args.json, res)
-        print(f"JSON: {args.json}")
+    _json_out(args.json, res, "JSON")
     return 0
 
 
 def cmd_residual(args) -> int:
     from spinehil.residual.augmented import save_augmented
+    from spinehil.residual.data import RecordingKey
     from spinehil.residual.report import format_text, plots, run
 
     def say(msg):
         print(msg, flush=True)
-    rep, res, base = run(args.data, args.model, args.models, args.key_file, args.facets,
-                         progress=say if not args.quiet else None)
+    rep, res, base = run(args.data, args.model, args.models, RecordingKey(args.key_file, args.allow_unauthenticated),
+                         args.facets, progress=say if not args.quiet else None)
     if args.report:
         rep["plots"] = plots(rep, res, base, args.report)
         if res["found"]:
@@ -322,10 +352,7 @@ def cmd_residual(args) -> int:
     for k in ("plots", "augmented_model"):
         if rep.get(k):
             print(f"{k.replace('_', ' ')}: {', '.join(rep[k])}")
-    if args.json:
-        from spinehil.core.files import write_json
-        write_json(args.json, rep)
-        print(f"JSON: {args.json}")
+    _json_out(args.json, rep, "JSON")
     return 0
 
 
@@ -338,8 +365,7 @@ def cmd_demo(args) -> int:
     args.protocol = "demo_wrench"
     args.mode, args.rig, args.replay, args.facets, args.implant = None, "sim", None, "cylinder", None
     args.rt = False
-    cmd_run(args)      # the summary says whether the run ended in the safe state
-    return 0
+    return cmd_run(args)        # 1 unless the run ended "done" (its summary says why)
 
 
 def cmd_run(args) -> int:
@@ -352,9 +378,10 @@ def cmd_run(args) -> int:
     print(f"HIL run over Zenoh: protocol {proto.name} ({proto.duration:.0f} s), mode {mode}, "
           f"rig {'replay ' + args.replay if args.replay else 'simulated'}, output {out}/")
     res = run_hil(args.protocol, out, mode=mode, replay=args.replay, facets=args.facets,
-                  deadline_ms=args.deadline_ms, implant=args.implant, rt_priority=args.rt)
+                  deadline_ms=args.deadline_ms, implant=args.implant, rt_priority=args.rt,
+                  models=getattr(args, "models", None))
     print(format_run(res))
-    return 0 if not res.get("safe_state") else 1
+    return 0 if res["outcome"] == "done" else 1
 
 
 def format_run(res: dict) -> str:
@@ -366,11 +393,10 @@ def format_run(res: dict) -> str:
         lines.append(f"loop period p50 {res['loop_dt_ms_p50']:.2f} ms, p99 {res['loop_dt_ms_p99']:.2f} ms; "
                      f"deadline misses (> 2 ms) {100 * res['deadline_miss_fraction']:.2f} %; pose-to-valve "
                      f"latency p50 {res['latency_us_p50']:.0f} us, p99 {res['latency_us_p99']:.0f} us")
-        if res["safe_state"]:
-            why = res.get("processes", {}).get("supervisor", {}).get("reason")
-            lines.append(f"the run ended in the SAFE STATE: {why}")
-        else:
-            lines.append("the protocol ran to its end without a safe state")
+    if res["outcome"] != "done":
+        lines.append("the run ended in the SAFE STATE: " + "; ".join(res["reasons"]))
+    else:
+        lines.append("the protocol ran to its end without a safe state")
     for n, r in res.get("processes", {}).items():
         lines.append(f"  {n}: {json.dumps(r)[:200]}")
     for k in ("plot", "csv"):
@@ -387,9 +413,13 @@ def cmd_platform(args) -> int:
     if args.plot:
         for p in plots(res, args.plot):
             print(f"plot: {p}")
-    if args.json:
-        write_json(args.json, _jsonable(public(res)))
-        print(f"json: {args.json}")
+    if args.write_capability:
+        from platform_ctrl.capability import CAPABILITY_FILE, capability_toml
+        from spinehil.core.files import write_text
+        layout = res["layout"]["name"]
+        write_text(CAPABILITY_FILE, capability_toml(res["layouts"][layout]["wrench_capability"], layout))
+        print(f"wrench capability (what protocols are checked against): {CAPABILITY_FILE}")
+    _json_out(args.json, _jsonable(public(res)))
     return 0
 
 
@@ -425,8 +455,7 @@ def cmd_sensitivity(args) -> int:
     res = sensitivity(args.facets)
     md = sensitivity_markdown(res)
     print(md)
-    if args.json:
-        write_json(args.json, res)
+    _json_out(args.json, res, label=None)
     if args.markdown:
         write_atomic(args.markdown, lambda tmp: Path(tmp).write_text(md + "\n"))
     return 0
@@ -538,9 +567,8 @@ def _identify_files(args) -> int:
         print(f"  valve steps: {len(steps.u_grid)} voltages, {len(steps.strokes)} strokes; written: {path}")
     if steps_data is None:
         print("no voltage-step record (--steps-data): force and volume fits only, no parameter file written")
-    elif args.json:
-        write_json(args.json, _jsonable({"actuators": idents}))
-        print(f"json: {args.json}")
+    else:
+        _json_out(args.json, _jsonable({"actuators": idents}))
     return 0
 
 
@@ -611,8 +639,7 @@ def cmd_identify(args) -> int:
                            "simulated_s": t_sim, "wall_s": wall},
               "actuators": {str(i): {"fits": idents[i].report, "truth": comps[i]} for i in actuators}}
     report_path = Path(args.json) if args.json else out / "identification.json"
-    write_json(report_path, _jsonable(report))
-    print(f"report: {report_path}")
+    _json_out(report_path, _jsonable(report), "report")
     return 0
 
 
@@ -642,7 +669,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_solve)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=["model", "platform", "control", "loop", "stability"])
+    b.add_argument("target", choices=["model", "platform", "control", "loop", "stability", "faults"])
+    b.add_argument("--cases", help="faults: ';'-separated case names (default: every case)")
+    b.add_argument("--deadline-ms", type=float, default=15.0, help="faults: the runs' stream deadline [ms]")
     b.add_argument("--out", help="loop: run folder (default a temporary one)")
     b.add_argument("--json")
     b.add_argument("-n", type=int, default=5000, help="wrench calls to time")
@@ -676,6 +705,8 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--out", help="run folder (default runs/<protocol>)")
     rn.add_argument("--deadline-ms", type=float, default=15.0, help="1 kHz stream deadline [ms] (safe hold within 20 ms)")
     rn.add_argument("--rt", action="store_true", help=RT_HELP)
+    rn.add_argument("--models", help="folder of identified actuator models the controller uses "
+                                     "(spinehil identify --out DIR; default the shipped ones)")
     rn.set_defaults(func=cmd_run)
 
     pl = sub.add_parser("platform", help="Stewart platform kinetostatics")
@@ -685,12 +716,36 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--grid", type=int, default=7, help="grid points per pose axis (n^6 poses)")
     pl.add_argument("--json")
     pl.add_argument("--plot", help="folder for the workspace and manipulability plots")
+    pl.add_argument("--write-capability", action="store_true",
+                    help="rewrite platform_ctrl/params/wrench_capability.toml (the protocol loader's check)")
     pl.set_defaults(func=cmd_platform)
 
     c = sub.add_parser("calibrate", help="calibrate the open points on the force cases")
     c.add_argument("dataset", choices=["moroney"])
     c.add_argument("--out", help="calibration file to write (default: the shipped one)")
     c.set_defaults(func=cmd_calibrate)
+
+    cf = sub.add_parser("conformance", help="check a foreign rig, model or controller process against the HIL "
+                                            "contract (docs/interfaces.md) over Zenoh")
+    cf.add_argument("target", choices=["rig", "model", "controller"])
+    cf.add_argument("--key-file", help="the run key (required for authenticated runs; absent: no authentication)")
+    cf.add_argument("--run-id", help="the run id, 16 hex digits (default a fresh one, printed: give it to the "
+                                     "process, or let it adopt it from the kit's state messages)")
+    cf.add_argument("--listen", action="append", help="zenoh endpoint(s) the kit listens on "
+                                                      "(default tcp/127.0.0.1:7447 unless --connect is given)")
+    cf.add_argument("--connect", action="append", help="zenoh endpoint(s) to connect to")
+    cf.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
+                    help="peer (default) or client: through a router given by --connect")
+    cf.add_argument("--rig", default="sim", help="rig name in the key expressions")
+    cf.add_argument("--deadline-ms", type=float, default=15.0,
+                    help="the deadline the process under test was given [ms]: its hold or fault is due within "
+                         "this + 5 ms; a model's latency p99 stays under it")
+    cf.add_argument("--duration", type=float, default=2.0, help="seconds per phase (default 2)")
+    cf.add_argument("--wait", type=float, default=120.0, help="seconds to wait for the process to answer")
+    cf.add_argument("--fault", choices=["safe-flag", "sensors-stop"], default="safe-flag",
+                    help="controller: the fault of the last phase (each latches: a fresh controller per fault)")
+    cf.add_argument("--json", help="write the results as JSON")
+    cf.set_defaults(func=cmd_conformance)
 
     it = sub.add_parser("implant-test", help="biofidelic implant test in lockstep: the implant's motion and "
                                              "load sharing against the intact and implanted models")
@@ -709,6 +764,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "identified models); any model: an augmented model written by --report")
     rs.add_argument("--facets", default="cylinder", choices=["cylinder", "hyperellipsoid"], help="vertebra model")
     rs.add_argument("--key-file", help="recording: the run key (default: run.key beside it)")
+    rs.add_argument("--allow-unauthenticated", action="store_true",
+                    help="recording without a run key: analyse its unauthenticated data anyway (the report says so)")
     rs.add_argument("--json", help="write the report here")
     rs.add_argument("--report", help="folder for plots and the augmented model")
     rs.add_argument("--quiet", action="store_true")

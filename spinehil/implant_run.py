@@ -30,10 +30,9 @@ from spinehil.core.spatial import so3_log
 
 DEG = np.pi / 180.0
 AXES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
-# [s] the implant's load is the load cells' mean over this window up to each instant.
-# DECISION: a stiff implant (the ball and socket's 10 kN/mm lining) rings in the force
-# loop at ~170 Hz, +-5 N in Fz (std 4-5 N over a hold); one sample would report that
-# ringing. 12 ms holds two of its periods and moves 2 deg of a 0.5 Hz cycle.
+# [s] the implant's load is the load cells' mean over this window up to each instant: a
+# stiff implant rings in the force loop, and the window spans two periods of that ringing
+# while a 0.5 Hz cycle moves little within it (docs/implants.md, "The implant test's load").
 LOAD_WINDOW_S = 0.012
 
 
@@ -78,8 +77,10 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     implant's motion and load share at the extremes with the static predictions."""
     from platform_ctrl import kinetostatics as ks
     from platform_ctrl.plant import Effects
-    from spinehil.hil import lockstep
+    from spinehil.hil.assembly import build
+    from spinehil.hil.lockstep import Lockstep
     from spinehil.hil.protocol import load_protocol
+    from spinehil.hil.specimens import implant_name, implant_of
     from vertebra_model.implants import implanted_equilibrium, intact_equilibrium
     from vertebra_model.model import Segment
 
@@ -87,9 +88,9 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     inst = _instants(proto)
     if not inst:
         raise InputError(f"protocol {proto.name}: no phase moves a moment axis; nothing to compare")
-    name = lockstep.implant_name(proto, implant)
-    rig_implant = lockstep.implant_of(name=name)
-    ls = lockstep.build(proto, mode="implant", implant=rig_implant, effects=Effects.parse(effects), seed=seed)
+    name = implant_name(proto, implant)
+    rig_implant = implant_of(name=name)
+    ls = Lockstep(build("implant", proto, implant=rig_implant, effects=Effects.parse(effects), seed=seed))
     R_0K5, p_0K5 = ls.model.R_0K5, ls.model.p_0K5
     R_ref, p_ref = _c5_in_c6(np.concatenate([ls.ctrl.g.p_EE0, np.zeros(3)]), R_0K5, p_0K5)
     samples = {}
@@ -103,7 +104,7 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
             return
         c = l.ctrl
         R, p = ks.pose_matrix(c.pose)
-        F_tcp = ks.wrench_of_leg_forces(c.g, R, p, c.meas["Q"]) - c.weight_wrench()
+        F_tcp = ks.wrench_of_leg_forces(c.g, R, p, c.meas.Q) - c.weight_wrench()
         R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
         F6, M6 = R.T @ F_tcp[:3], R.T @ F_tcp[3:]
         w5 = np.concatenate([F6, M6 - np.cross(p65, F6)])          # implant on C5, about K5
@@ -121,7 +122,7 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
         raise InputError(f"the implant run ended in the safe state: {ls.ctrl.guard.reason}")
 
     tissues, intact = Segment(disc=False), Segment()
-    pred_implant = lockstep.implant_of(name=name)
+    pred_implant = implant_of(name=name)
     q_s = None
     st = getattr(pred_implant, "initial_state", None)
     unl = implanted_equilibrium(tissues, pred_implant, (np.zeros(3), np.zeros(3)), state=st)

@@ -28,7 +28,7 @@ def test_bad_load_arguments(arg, match):
 
 def test_error_exit_and_no_partial_file(tmp_path, capsys):
     out = tmp_path / "s.json"
-    assert main(["solve", "--load", "Fz=-100000", "--json", str(out)]) == 2
+    assert main(["solve", "--load", "Fz=-9000", "--json", str(out)]) == 2
     assert "cannot be carried" in capsys.readouterr().err
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
@@ -52,3 +52,23 @@ def test_validate_cli_json_and_plot(tmp_path, capsys):
     assert "calibrated" in d and "solver" in d
     assert p.stat().st_size > 10000
     assert "FLX" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("load, words", [("My=1e308", "beyond"), ("My=1_000", "not a number"),
+                                         ("My=0x10", "not a number"), ("Fz=nan", "not finite")])
+def test_load_argument_edges_are_clear_errors(load, words, capsys):
+    import warnings
+    from spinehil import cli
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")           # no RuntimeWarning before the error
+        assert cli.main(["solve", "--load", load, "--json", "unused.json"]) == 2
+    assert words in capsys.readouterr().err
+
+
+def test_a_csv_that_is_not_utf8_is_a_clear_error(tmp_path, capsys):
+    from spinehil import cli
+    f = tmp_path / "latin1.csv"
+    f.write_bytes("t [s],u1 [V]\n0.0,1\n# caf\xe9\n".encode("latin-1"))
+    assert cli.main(["identify", "--data", str(f), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "line 3: not UTF-8" in err and "Traceback" not in err

@@ -6,6 +6,7 @@ import pytest
 from platform_ctrl.control import Guard, ImprovedController, ThesisController, envelope, table_4_4
 from platform_ctrl.plant import Effects, TestBed
 from platform_ctrl.scenarios import metrics, run_scenario, scenarios
+from platform_ctrl.signals import Measurement
 from platform_ctrl.actuator_model import load_identified
 
 
@@ -103,7 +104,7 @@ class _Faulty:
 
 
 def _nan_force(meas, target, k):
-    return {**meas, "Q": np.array([np.nan])}, target
+    return meas._replace(Q=np.array([np.nan])), target
 
 
 class _FrozenPressure:
@@ -116,14 +117,14 @@ class _FrozenPressure:
 
     def __call__(self, meas, target, k):
         if self.p is None:
-            self.p = meas["p"].copy()
-        return {**meas, "p": self.p}, target
+            self.p = meas.p.copy()
+        return meas._replace(p=self.p), target
 
 
 def _saturated(meas, target, k):
-    sat = meas["saturated"].copy()
+    sat = meas.saturated.copy()
     sat[0, 0] = True
-    return {**meas, "saturated": sat}, target
+    return meas._replace(saturated=sat), target
 
 
 def _wild_target(meas, target, k):
@@ -139,7 +140,10 @@ def test_faults_give_a_safe_hold_with_a_reason(models, fault, words):
     assert np.all(np.isfinite(run.u)) and np.all((run.u >= 0) & (run.u <= 10))
     # the hold keeps the leg near its last good force (no wild command)
     assert run.excursion() < 5.0
-    assert run.guard.events[0][0] - run.t_fault <= 0.02           # detected within 20 ms
+    if fault is not _FrozenPressure:
+        assert run.guard.events[0][0] - run.t_fault <= 0.02       # detected within 20 ms
+    # a reading stuck at its true value is harmless until the force moves: it is detected
+    # once the force has moved 2 N (Limits.frozen_moved_N), before the excursion reaches 5 N
 
 
 def test_thesis_controller_commands_stay_in_range_for_wild_inputs(models):
@@ -147,8 +151,8 @@ def test_thesis_controller_commands_stay_in_range_for_wild_inputs(models):
     guard = Guard(models[:1], expect_noise=False)
     rng = np.random.default_rng(0)
     for k in range(200):
-        meas = {"Q": rng.normal(0, 500, 1), "p": rng.uniform(-1e5, 9e5, 1), "s": rng.normal(0, 0.03, 1),
-                "saturated": np.zeros((1, 3), bool)}
+        meas = Measurement(Q=rng.normal(0, 500, 1), p=rng.uniform(-1e5, 9e5, 1), s=rng.normal(0, 0.03, 1),
+                           saturated=np.zeros((1, 3), bool))
         target = rng.normal(0, 800, 1)
         u, _ = guard.filter(k * 0.01, meas, target, ctrl.step(k * 0.01, meas, target))
         assert np.all(np.isfinite(u)) and 0.0 <= u[0] <= 10.0
@@ -175,13 +179,20 @@ def test_guard_fast_path_agrees_with_the_limits_it_words(models):
               and np.all(np.abs(s) <= lim.stroke) and np.all(np.abs(Q) <= lim.load_cell)
               and np.all((pull + lim.envelope_margin <= F_T) & (F_T <= push - lim.envelope_margin))
               and np.all(np.abs(F_T) <= lim.load_cell))
-        why = guard.check(0.0, {"Q": Q, "p": p, "s": s, "saturated": sat}, F_T)
+        why = guard.check(0.0, Measurement(Q=Q, p=p, s=s, saturated=sat), F_T)
         assert (why is None) == ok, (why, Q, p, s, F_T, sat)
         n_out += not ok
     assert 200 < n_out < 1800
 
 
-@pytest.mark.parametrize("name", list(scenarios(short=True)))
+# slow: the gentler platform steps (dT0.5 runs the same path with the sharpest transitions, and
+# test_platform_steps_settle_fast the improved controller at dT2) and actuator_steps200 (both
+# controllers run it in test_improved_controller_beats_the_thesis_on_steps)
+SLOW_SCENARIOS = {"platform_steps_dT2", "platform_steps_dT6", "actuator_steps200"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_SCENARIOS else n
+                                  for n in scenarios(short=True)])
 def test_every_thesis_scenario_runs_short_for_both_controllers(models, name):
     """The thesis's experiments (Figs. 4.31-4.35, 5.6-5.10) in short mode: both
     controllers stay in their limits, and the improved one tracks better."""
@@ -201,7 +212,8 @@ def test_compiled_relations_match_the_model(models):
     """The improved controller's compiled hot path computes the model's own relations."""
     from platform_ctrl import control_kernels as ck
     arr = ck.pack(models)
-    s0, ds, p0, dp, Qg, npv, ug, k, l, pm_s, pm_p, lo, hi, dv, iv, V0 = arr
+    s0, ds, p0, dp, Qg, npv = arr.s0, arr.ds, arr.p0, arr.dp, arr.Qg, arr.npv
+    ug, k, l, pm_s, pm_p, lo, hi = arr.ug, arr.k, arr.l, arr.pm_s, arr.pm_p, arr.lo, arr.hi
     rng = np.random.default_rng(2)
     for i, m in enumerate(models):
         for _ in range(50):
@@ -214,3 +226,23 @@ def test_compiled_relations_match_the_model(models):
             pdot = rng.uniform(-20e5, 20e5)
             assert ck.inverse_f1_k(ug[i], k[i], l[i], pdot, p) == pytest.approx(m.inverse_f1(pdot, p), abs=1e-9)
             assert ck.volume_k_check(arr, i, s) == pytest.approx(m.volume_at(s), rel=1e-12)
+
+
+def test_a_still_platform_read_by_16_bit_converters_is_not_a_frozen_sensor(models):
+    """Readings of a still platform repeat (quantised, little noise): no trip; a pressure stuck
+    while its force moves, or every reading stuck (a dead acquisition), trips."""
+    def meas(Q, p, s):
+        return Measurement(Q=np.array(Q, float), p=np.array(p, float), s=np.array(s, float),
+                           saturated=np.zeros((1, 3), bool))
+    guard = Guard(models[:1], expect_noise=True)
+    lsb_s = 40e-3 / 65536
+    for k in range(500):                      # force and pressure constant, the stroke toggling an LSB
+        assert guard.check(k * 1e-3, meas([100.0], [2.5e5], [lsb_s * (k % 2)]), np.array([100.0])) is None
+    stuck = Guard(models[:1], expect_noise=True)
+    why = [stuck.check(k * 1e-3, meas([100.0 + 0.5 * k], [2.5e5], [lsb_s * (k % 2)]), np.array([100.0]))
+           for k in range(30)]
+    first = next(k for k, w in enumerate(why) if w is not None)
+    assert "pressure sensor frozen" in why[first] and first <= 20
+    dead = Guard(models[:1], expect_noise=True)
+    why = [dead.check(k * 1e-3, meas([100.0], [2.5e5], [0.0]), np.array([100.0])) for k in range(60)]
+    assert why[40] is None and why[55] is not None and "stuck acquisition" in why[55]

@@ -9,6 +9,7 @@ from platform_ctrl import kinetostatics as ks
 from platform_ctrl.geometry import load_platform
 from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
 from platform_ctrl.actuator_model import load_identified
+from spinehil.hil.assembly import build, part
 from spinehil.hil.lockstep import Lockstep
 from spinehil.hil.messages import FLAG_TAKEOVER, Codec
 from spinehil.hil.nodes import ControllerNode, RigNode, SupervisorNode
@@ -22,8 +23,10 @@ MODELS = load_identified()
 class StubModel:
     """A model process that answers each pose with a fixed target wrench (or a fault)."""
 
+    inputs, outputs, wake = ("pose", "state"), ("wrench",), ("pose",)   # as a model node's
+
     def __init__(self, codec, wrench, flags=0):
-        self.codec, self.w, self.seq, self.flags = codec, np.asarray(wrench, float), 0, flags
+        self.codec, self.w, self.seq, self.flags = codec.for_source("model"), np.asarray(wrench, float), 0, flags
         self.load = np.zeros(6)
         self.dead = False
         self.nan = False
@@ -39,7 +42,7 @@ class StubModel:
         w = np.full(6, np.nan) if self.nan else self.w
         if self.nan:           # bypass the encoder's checks as a broken process would
             out = self.codec.encode("wrench", self.seq, m.t_sample, {"wrench": np.zeros(6), "pose_seq": [m.seq]})
-            head, body = out[:32], bytearray(out[32:-16])
+            head, body = out[:48], bytearray(out[48:-16])
             body[0:8] = struct.pack("<d", float("nan"))
             out = head + bytes(body) + self.codec._tag(head + bytes(body))
         else:
@@ -54,8 +57,10 @@ def _setup(mode="virtual", wrench=(-20.0, 0, 0, 0, 0, 0), protocol="demo_wrench"
     rig = PlatformRig(G, rigid_shaft(), effects=Effects() if effects is None else effects, seed=0)
     sup = SupervisorNode(load_protocol(protocol), codec, mode)
     ctrl = ControllerNode(G, MODELS, codec, "improved")
-    model = StubModel(codec, wrench) if mode != "wrench" else None
-    ls = Lockstep(sup, RigNode(rig, codec), ctrl, model)
+    parts = [part("supervisor", sup), part("rig", RigNode(rig, codec)), part("controller", ctrl)]
+    if mode != "wrench":
+        parts.append(part("model", StubModel(codec, wrench)))
+    ls = Lockstep(parts)
     sup.arm()
     sup.start(0.0)
     return ls
@@ -64,7 +69,7 @@ def _setup(mode="virtual", wrench=(-20.0, 0, 0, 0, 0, 0), protocol="demo_wrench"
 def _measured(ls):
     c = ls.ctrl
     R, p = ks.pose_matrix(c.pose)
-    return ks.wrench_of_leg_forces(G, R, p, c.meas["Q"]) - c.weight_wrench()
+    return ks.wrench_of_leg_forces(G, R, p, c.meas.Q) - c.weight_wrench()
 
 
 def test_wrench_protocol_runs_in_lockstep_and_tracks():
@@ -74,7 +79,7 @@ def test_wrench_protocol_runs_in_lockstep_and_tracks():
     w = _measured(ls)
     assert w[0] == pytest.approx(-40.0, abs=1.5)
     assert np.all(np.abs(w[1:3]) < 1.5)
-    assert ls.ctrl.counters.rejected == 0
+    assert ls.ctrl.inbox.rejected == 0
 
 
 def _excursion_after(ls, t_fault, seconds=0.5):
@@ -146,10 +151,10 @@ def test_random_and_malformed_payloads_are_counted_and_rejected():
     ls = _setup("wrench")
     ls.run(0.5)
     rng = np.random.default_rng(0)
-    good = Codec(KEY).encode("sensors", 10 ** 6, 0.5, {"Q": np.zeros(6), "p": np.zeros(6), "s": np.zeros(6),
+    good = Codec(KEY, source="rig").encode("sensors", 10 ** 6, 0.5, {"Q": np.zeros(6), "p": np.zeros(6), "s": np.zeros(6),
                                                          "saturated": np.zeros(18)})
     n = 0
-    before = ls.ctrl.counters.rejected + ls.rig.counters.rejected
+    before = ls.ctrl.inbox.rejected + ls.rig.inbox.rejected
     for k in range(10000):
         kind = k % 4
         if kind == 0:
@@ -166,7 +171,7 @@ def test_random_and_malformed_payloads_are_counted_and_rejected():
                                 ("state", ls.ctrl.on_state), ("valves", ls.rig.on_valves)):
             handler(payload, ls.now)
             n += 1
-    after = ls.ctrl.counters.rejected + ls.rig.counters.rejected
+    after = ls.ctrl.inbox.rejected + ls.rig.inbox.rejected
     assert after - before == n                   # every one counted and rejected
     ls.run(0.5)
     assert ls.ctrl.guard.reason is None          # and the run goes on
@@ -176,15 +181,15 @@ def test_a_foreign_publisher_cannot_move_the_rig():
     ls = _setup("wrench")
     ls.run(0.5)
     u_before = ls.rig.u.copy()
-    foreign = Codec(b"not-this-run")
+    foreign = Codec(b"not-this-run", source="controller")
     for k in range(50):
         bad = foreign.encode("valves", 10 ** 6 + k, ls.now, {"u": np.full(6, 10.0)})
         ls.rig.on_valves(bad, ls.now)
-        unauth = Codec(b"").encode("valves", 10 ** 6 + k, ls.now, {"u": np.full(6, 10.0)})
+        unauth = Codec(b"", source="controller").encode("valves", 10 ** 6 + k, ls.now, {"u": np.full(6, 10.0)})
         ls.rig.on_valves(unauth, ls.now)
     assert np.array_equal(ls.rig.u, u_before)
-    assert ls.rig.counters.reasons.get("valves: bad run token (not a process of this run)") == 100
-    assert ls.rig.counters.accepted > 0          # the run's own controller still commands it
+    assert ls.rig.inbox.reasons.get("valves: bad run token (not a process of this run)") == 100
+    assert ls.rig.inbox.accepted > 0          # the run's own controller still commands it
 
 
 def test_model_handover_is_bumpless():
@@ -212,22 +217,25 @@ def test_documented_layout_drives_a_minimal_rig():
     def tag(data):
         return hmac.new(KEY, data, hashlib.sha256).digest()[:16]
 
+    run_id = bytes.fromhex("0123456789abcdef")
+    HEAD = "<2sBBB3x8sIIdQI4x"              # 48 bytes
+
     def sensors_payload(seq, t, Q, p, s):
         body = struct.pack("<36d", *Q, *p, *s, *([0.0] * 18))
-        head = struct.pack("<2sBBIdQII", b"SH", 2, 1, seq, t, time.time_ns(), len(body), 0)
+        head = struct.pack(HEAD, b"SH", 3, 1, 2, run_id, seq, 0, t, time.time_ns(), len(body))
         return head + body + tag(head + body)
 
     def valves_of(payload):
-        magic, ver, tid, seq, t, tns, blen, flags = struct.unpack_from("<2sBBIdQII", payload)
-        assert magic == b"SH" and ver == 2 and tid == 2 and blen == 48
-        assert hmac.compare_digest(tag(payload[:32 + blen]), payload[32 + blen:])
-        return np.array(struct.unpack_from("<6d", payload, 32))
+        magic, ver, tid, src, rid, seq, flags, t, tns, blen = struct.unpack_from(HEAD, payload)
+        assert magic == b"SH" and ver == 3 and tid == 2 and src == 3 and rid == run_id and blen == 48
+        assert hmac.compare_digest(tag(payload[:48 + blen]), payload[48 + blen:])
+        return np.array(struct.unpack_from("<6d", payload, 48))
 
     # the minimal rig: a test bed per leg, clamped; it answers valve commands
     from platform_ctrl.plant import TestBed
     bed = TestBed(6, effects=Effects.none())
     bed.set_pressure([2.5e5] * 6)
-    codec = Codec(KEY)
+    codec = Codec(KEY, run_id)
     sup = SupervisorNode(load_protocol("demo_wrench"), codec, "wrench")
     ctrl = ControllerNode(G, MODELS, codec, "improved", expect_noise=False)
     sup.arm()
@@ -241,11 +249,11 @@ def test_documented_layout_drives_a_minimal_rig():
         for _ in range(1):
             bed.step(u)
         meas = bed.measure()
-        for st, payload in ctrl.on_sensors(sensors_payload(seq, now, meas["Q"], meas["p"], meas["s"]), now):
+        for st, payload in ctrl.on_sensors(sensors_payload(seq, now, meas.Q, meas.p, meas.s), now):
             if st == "valves":
                 u = valves_of(payload)
         seq += 1
-    assert ctrl.counters.rejected == 0 and ctrl.guard.reason is None
+    assert ctrl.inbox.rejected == 0 and ctrl.guard.reason is None
     assert np.all((u >= 0) & (u <= 10))
     # the legs follow the protocol's leg targets (Fx = -40 N PT1 at t = 2 s: about -37 N)
     Q_T = ks.leg_forces(G, np.eye(3), G.p_EE0, sup.load() + ctrl.weight_wrench())
@@ -274,12 +282,11 @@ name = "hold"
 def test_virtual_specimen_reproduces_the_model_equilibrium(tmp_path):
     """Nothing in the slot, the model in the loop: the platform settles where C6 would
     sit under 49 N preload + 1.8 Nm flexion (the model's own statics)."""
-    from spinehil.hil import lockstep
     from vertebra_model.model import Segment
     from vertebra_model.statics import solve_equilibrium
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
-    ls = lockstep.build(load_protocol(str(f)))
+    ls = Lockstep(build("virtual", load_protocol(str(f))))
     ls.sup.arm()
     ls.sup.start(0.0)
     ls.run(4.4)
@@ -297,15 +304,15 @@ def test_virtual_specimen_reproduces_the_model_equilibrium(tmp_path):
 def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
     """An elastomeric disc in the slot, the model renders the tissues without disc: under
     49 N + 1.8 Nm flexion C5 settles where the implanted segment's statics put it (the
-    coupling must not carry the implant's share: it did, 3.7 deg against 2.3 deg)."""
-    from spinehil.hil import lockstep
+    coupling must not carry the implant's share, or the tissues are evaluated at the wrong
+    pose: docs/hil.md, "Share of the implant")."""
     from vertebra_model.implants import ElastomericDisc, implanted_equilibrium
     from vertebra_model.model import Segment
     from vertebra_model.statics import solve_equilibrium
     f = tmp_path / "flx_implant.toml"
     f.write_text(FLX.replace('mode = "virtual"', 'mode = "implant"'))
-    ls = lockstep.build(load_protocol(str(f)), implant=ElastomericDisc())
-    assert ls.model.share_centre is None                 # the disc's share on all six axes
+    ls = Lockstep(build("implant", load_protocol(str(f)), implant=ElastomericDisc()))
+    assert ls.model.coupling.share_centre is None        # the disc's share on all six axes
     ls.sup.arm()
     ls.sup.start(0.0)
     ls.run(4.4)
@@ -322,13 +329,14 @@ def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
 
 
 def test_implant_specimen_keeps_the_implant_damping():
-    """The simulated implant brings its own damping into the rig (without it the 600 N/mm
-    disc rang at 66 Hz in the force loop), and at least 5 % of critical on every axis."""
-    from spinehil.hil.lockstep import ImplantSpecimen, share_axes_of
+    """The simulated implant brings its own damping into the rig (without it a stiff disc
+    rings in the force loop: docs/hil.md, "Rig bug found and fixed"), and at least 5 % of
+    critical on every axis."""
+    from spinehil.hil.specimens import JIG_DESIGN_INERTIA, ImplantSpecimen, share_axes_of
     from vertebra_model.implants import BallSocketImplant, ElastomericDisc
     s = ImplantSpecimen(ElastomericDisc(), G)
     assert np.diag(s.D)[:3] == pytest.approx([1000.0] * 3, rel=0.02)       # Ns/m, the disc's b
-    crit = 2 * np.sqrt(np.abs(np.diag(s.K)) * np.array([G.mass] * 3 + [0.03] * 3))
+    crit = 2 * np.sqrt(np.abs(np.diag(s.K)) * JIG_DESIGN_INERTIA)
     assert np.all(np.diag(s.D) >= 0.05 * crit - 1e-9)
     bs = BallSocketImplant()
     anchor = np.copy(bs.state)
@@ -340,12 +348,11 @@ def test_implant_specimen_keeps_the_implant_damping():
 
 def test_virtual_specimen_is_stable_without_the_muscles_hysteresis(tmp_path):
     """With the plant's effects off nothing but the loop damps the virtual specimen: without
-    the band-limited coupling damper a 1.9 Hz rocking grew (0.83 deg at 4.4 s, 7 deg at 10 s)."""
+    the band-limited coupling damper it rocks (docs/hil.md, "Why the damper")."""
     from platform_ctrl.plant import Effects
-    from spinehil.hil import lockstep
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
-    ls = lockstep.build(load_protocol(str(f)), effects=Effects.none())
+    ls = Lockstep(build("virtual", load_protocol(str(f)), effects=Effects.none()))
     ls.sup.arm()
     ls.sup.start(0.0)
     seen = []
@@ -362,7 +369,7 @@ def test_replay_rig_feeds_recorded_samples(tmp_path):
     for k in range(300):
         ls.tick()
         m = ls.ctrl.meas
-        rows.append([ls.now] + list(m["Q"]) + list(m["p"] / 1e5) + list(m["s"] * 1e3))
+        rows.append([ls.now] + list(m.Q) + list(m.p / 1e5) + list(m.s * 1e3))
     head = ["t [s]"] + [f"Q{i} [N]" for i in range(1, 7)] + [f"p{i} [bar]" for i in range(1, 7)] + \
         [f"s{i} [mm]" for i in range(1, 7)]
     f = tmp_path / "replay.csv"
@@ -375,7 +382,7 @@ def test_replay_rig_feeds_recorded_samples(tmp_path):
         for st, payload in rep.tick(k * 1e-3):
             ctrl.on_sensors(payload, k * 1e-3)
         poses.append(ctrl.pose.copy())
-    assert ctrl.counters.rejected == 0 and rep.done
+    assert ctrl.inbox.rejected == 0 and rep.done
     assert np.allclose(poses[-1], ls.ctrl.pose, atol=1e-6)
 
 
@@ -430,21 +437,19 @@ def test_ball_and_socket_implant_at_a_hold(tmp_path):
     assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.15)
 
 
-# largest |HIL - implanted statics| [deg] at the extremes, per (effects, moment axis); measured
-# 2026-12-16 (K_c,rot 40 Nm/rad): 0.40 / 0.90 with the effects off, 1.29 / 0.97 with them on (the
-# muscles' hysteresis through the soft rotational coupling; the extension extreme also moves by ~0.3
-# deg with small changes of the coupling: a dynamic, not a static, difference)
+# largest |HIL - implanted statics| [deg] allowed at the extremes, per (effects, moment axis): the
+# measured errors (docs/hil.md, "The ball and socket under a cycle") with room for the extension
+# extreme, which moves with small changes of the coupling (a dynamic, not a static, difference)
 BALL_SOCKET_TOL_DEG = {("none", "My"): 0.8, ("none", "Mx"): 1.3, ("all", "My"): 1.6, ("all", "Mx"): 1.3}
 
 
+@pytest.mark.slow          # fewer cycles in the default suite: tests/test_short_runs.py
 @pytest.mark.parametrize("effects", ["none", "all"])
 def test_ball_and_socket_under_half_hertz_cycles(effects):
     """protocols/implant_ball_socket.toml (+-1.5 Nm flexion/extension, +-0.5 Nm lateral
-    bending, 50-150 N, 0.5 Hz): at each extreme near the implanted statics. Before
-    2026-12-16 (the share low-passed at 0.1 s on the force axes) the flexion peak was 4.0
-    deg with the plant's effects off and 6.5 deg with them on, against 2.48 deg; with a
-    damper sized for the coupling alone lateral bending lagged the load by 60 deg and
-    read 0.1-2 deg at the extremes against 7.4 deg."""
+    bending, 50-150 N, 0.5 Hz): at each extreme near the implanted statics. It guards the
+    articulating coupling (a share low-passed on the force axes overshoots flexion) and the
+    series damper (one sized for the coupling alone lags lateral bending), docs/hil.md."""
     from spinehil.implant_run import implant_test
     res = implant_test("implant_ball_socket", effects=effects)
     assert res["implant"] == "ball_socket"
@@ -462,11 +467,20 @@ def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):
     from spinehil import cli
     calls = []
 
+    ending = {"outcome": "done", "reasons": []}
+
     def fake(protocol, out, **kw):
         calls.append((protocol, out, kw))
-        return {"wall_s": 0.0, "processes": {}}
+        return {"wall_s": 0.0, "processes": {}, **ending}
     monkeypatch.setattr(spinehil.hil.launcher, "run_hil", fake)
     assert cli.main(["demo", "--out", str(tmp_path / "d")]) == 0
+    # a run that ended safe (here: a process died) exits 1, the demo as well
+    ending.update(outcome="safe", reasons=["process controller exited during the run (status -9)"])
+    assert cli.main(["demo", "--out", str(tmp_path / "d")]) == 1
+    assert cli.main(["run", "demo_wrench", "--out", str(tmp_path / "d")]) == 1
+    ending.update(outcome="done", reasons=[])
+    assert cli.main(["run", "demo_wrench", "--models", "M", "--out", str(tmp_path / "d")]) == 0
+    assert calls[-1][2]["models"] == "M"
     assert calls[-1][0] == "demo_wrench" and calls[-1][2]["implant"] is None
     assert cli.main(["run", "implant_siskey", "--implant", "ball_socket", "--out", str(tmp_path / "r")]) == 0
     assert calls[-1][2]["implant"] == "ball_socket" and calls[-1][2]["mode"] == "implant"
@@ -486,14 +500,14 @@ def _target_steps(ls, n):
     return d[:, :3].max(), d[:, 3:].max()
 
 
+@pytest.mark.slow  # the model handover in the default suite: test_model_handover_is_bumpless
 def test_swapping_the_cylinder_model_for_the_hyperellipsoid_one_is_bumpless(tmp_path):
     """A second model process (the other facet model) takes over the wrench stream mid-run."""
-    from spinehil.hil import lockstep
     from spinehil.hil.nodes import ModelNode
     from vertebra_model.model import Segment
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
-    ls = lockstep.build(load_protocol(str(f)), key=KEY)
+    ls = Lockstep(build("virtual", load_protocol(str(f)), key=KEY))
     ls.sup.arm()
     ls.sup.start(0.0)
     ls.run(2.5)                                     # preload on, flexion ramping
@@ -504,12 +518,12 @@ def test_swapping_the_cylinder_model_for_the_hyperellipsoid_one_is_bumpless(tmp_
     dF, dM = _target_steps(ls, 1200)
     assert dF <= 2.0 and dM <= 0.05, (dF, dM, before)
     assert ls.ctrl.took_over and ls.ctrl.guard.reason is None
-    assert ls.ctrl.counters.rejected == 0
+    assert ls.ctrl.inbox.rejected == 0
     # the replaced process, still publishing, no longer moves the target
     w = ls.ctrl.target.copy()
-    old = ls.ctrl.codec.encode("wrench", 10 ** 6, ls.ctrl.t_sample, {"wrench": np.full(6, 0.5), "pose_seq": [0]})
+    old = ls.ctrl.codec.for_source("model").encode("wrench", 10 ** 6, ls.ctrl.t_sample, {"wrench": np.full(6, 0.5), "pose_seq": [0]})
     ls.ctrl.on_wrench(old, ls.now)
-    assert np.array_equal(ls.ctrl.target, w) and ls.ctrl.counters.rejected == 1
+    assert np.array_equal(ls.ctrl.target, w) and ls.ctrl.inbox.rejected == 1
 
 
 def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
@@ -517,16 +531,15 @@ def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     sensor stream (takeover flag, its sample clock and sequence going on). The recording
     is of another run of the same protocol (another seed of the plant's spread and noise),
     so the replayed pose does not continue the live one exactly."""
-    from spinehil.hil import lockstep
     from spinehil.hil.nodes import ReplayRigNode
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
     proto = load_protocol(str(f))
-    rec = lockstep.build(proto, key=KEY, seed=1)
+    rec = Lockstep(build("virtual", proto, key=KEY, seed=1))
     rec.sup.arm()
     rec.sup.start(0.0)
     rec.run_recording_sensors(4.0, tmp_path / "other_run.csv")
-    ls = lockstep.build(proto, key=KEY, seed=0)
+    ls = Lockstep(build("virtual", proto, key=KEY, seed=0))
     ls.sup.arm()
     ls.sup.start(0.0)
     ls.run(2.5)
@@ -539,13 +552,13 @@ def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     jump = np.abs(ls.ctrl.pose - pose_before)
     assert dF <= 2.0 and dM <= 0.05, (dF, dM, jump)
     assert ls.ctrl.rig_took_over and ls.ctrl.guard.reason is None
-    assert ls.ctrl.counters.rejected == 0 and ls.rig.k > 0
+    assert ls.ctrl.inbox.rejected == 0 and ls.rig.k > 0
     # the replaced simulator, were it still publishing, is not listened to
-    old = ls.ctrl.codec.encode("sensors", 10 ** 6, ls.ctrl.t_sample + 1e-3,
+    old = ls.ctrl.codec.for_source("rig").encode("sensors", 10 ** 6, ls.ctrl.t_sample + 1e-3,
                                {"Q": np.zeros(6), "p": np.zeros(6), "s": np.zeros(6), "saturated": np.zeros(18)})
     pose = ls.ctrl.pose.copy()
     ls.ctrl.on_sensors(old, ls.now)
-    assert np.array_equal(ls.ctrl.pose, pose) and ls.ctrl.counters.rejected == 1
+    assert np.array_equal(ls.ctrl.pose, pose) and ls.ctrl.inbox.rejected == 1
 
 
 
@@ -600,10 +613,10 @@ def test_stability_bench_scales_the_specimen_of_a_wrench_protocol(tmp_path, monk
 
 
 def test_coupling_damper_damps_each_mode_at_its_own_stiffness():
-    """nodes.coupling_damper: 0.3 of critical for the tissues' tangent in series with the
+    """coupling.coupling_damper: 0.3 of critical for the tissues' tangent in series with the
     coupling, a full matrix: a stiff specimen gets the coupling's damper, a free direction
     (a joint's neutral zone, here an oblique one) none, and every mode its damping ratio."""
-    from spinehil.hil.nodes import coupling_damper
+    from spinehil.hil.coupling import coupling_damper
     K_c, m = np.array([60.0, 60.0, 60.0]), np.array([0.03] * 3)
     D = coupling_damper(np.eye(3) * 1e6, K_c, m, 0.3)
     assert np.allclose(D, np.diag(2 * 0.3 * np.sqrt(K_c * m)), rtol=1e-4)

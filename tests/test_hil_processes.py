@@ -76,16 +76,16 @@ def _state(folder):
         return ""
 
 
-@pytest.mark.parametrize("fault", ["SIGSTOP", "SIGKILL"])
+@pytest.mark.parametrize("fault", ["SIGSTOP", pytest.param("SIGKILL", marks=pytest.mark.slow)])   # a kill: the rig test
 def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, fault):
-    """Virtual mode over Zenoh: the model process is stopped (it keeps its liveliness
-    token: only the controller's wrench deadline can see it) or killed mid-run."""
+    """Virtual mode over Zenoh: the model process is stopped (it keeps its liveliness token:
+    the controller's wrench deadline or the supervisor's heartbeat watch sees it) or killed."""
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
     ep = f"tcp/127.0.0.1:{free_port()}"
     common = ["--key-file", str(key), "--connect", ep]
     sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
-                  "--protocol", "pure_moment_flexext", "--expect", "rig,controller,model-cylinder",
+                  "--protocol", "pure_moment_flexext", "--expect", "rig,controller,model",
                   "--deadline-ms", "100"], tmp_path / "supervisor.log")
     time.sleep(0.3)
     procs = {"supervisor": sup,
@@ -109,8 +109,8 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     report = json.loads((tmp_path / "supervisor.log").read_text().strip().splitlines()[-1])
     assert report["state"] == "safe"
     ctrl = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
-    if fault == "SIGSTOP":                  # alive but silent: the consumer's deadline
-        assert "wrench stream missed" in ctrl["safe_reason"]
+    if fault == "SIGSTOP":                  # alive but silent: the consumer's deadline or its heartbeat
+        assert "wrench stream missed" in ctrl["safe_reason"] or "model stalled" in report["reason"]
     else:                                   # the deadline or the lost liveliness token, whichever first
         assert "wrench stream missed" in str(ctrl["safe_reason"]) or "model" in report["reason"]
     r = read_recording(tmp_path / "rec.mcap", b"0123456789abcdef")
@@ -120,12 +120,14 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     assert len(wrench) > 500 and status[-1]["fault"][0] == 1.0
 
 
+@pytest.mark.slow  # the handover logic in the default suite: test_hil.py's lockstep swap tests
 def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     """The rig process is replaced during a run: a replay process takes over the sensor
     stream (--replay --takeover), then the simulator is killed; the run goes on."""
-    from spinehil.hil import lockstep
+    from spinehil.hil.assembly import build
+    from spinehil.hil.lockstep import Lockstep
     from spinehil.hil.protocol import load_protocol
-    rec = lockstep.build(load_protocol("demo_wrench"), seed=1)      # a recording to replay
+    rec = Lockstep(build("wrench", load_protocol("demo_wrench"), seed=1))      # a recording to replay
     rec.sup.arm()
     rec.sup.start(0.0)
     rec.run_recording_sensors(20.0, tmp_path / "replay.csv")
@@ -162,6 +164,7 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     assert replay["ticks"] > 1500          # it fed the controller for the last 2.5 s
 
 
+@pytest.mark.slow  # peer mode in the default suite: the other process tests
 def test_processes_in_client_mode_run_through_a_router(tmp_path):
     """The several-hosts configuration of docs/interfaces.md on loopback: a zenoh router
     (`python -m spinehil.hil.realtime router`) and every process in client mode connected
@@ -170,7 +173,7 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep], tmp_path / "router.log")
+    router = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep, "--key-file", str(key)], tmp_path / "router.log")
     common = ["--key-file", str(key), "--zenoh-mode", "client", "--connect", ep]
     time.sleep(0.5)
     sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
@@ -196,12 +199,13 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
     assert len(sensors) > 500 and not r.skipped
 
 
+@pytest.mark.slow          # one cycle per axis in the default suite: tests/test_short_runs.py
 def test_the_ball_and_socket_implant_test_runs_over_zenoh(tmp_path):
     """implant mode with the articulating coupling as processes (rig, controller, model,
-    supervisor, recorder): the whole ball-and-socket protocol without a safe state. Its
-    rotational coupling at 90 Nm/rad passed lockstep but tripped over Zenoh, where the
-    target is 2-5 ms old and some poses go unanswered; the model compiling at its first
-    pose (5.8 s) tripped the wrench deadline before the warm-up."""
+    supervisor, recorder): the whole ball-and-socket protocol without a safe state. It
+    guards what lockstep does not see: the coupling's stiffness against a target some ms
+    old with some poses unanswered, and the model's warm-up before its first pose
+    (docs/hil.md, "The articulating implant's coupling")."""
     from spinehil.hil.launcher import run_hil
     res = run_hil("implant_ball_socket", tmp_path / "run", progress=False, deadline_ms=100.0)
     assert res["safe_state"] is False, res["processes"]

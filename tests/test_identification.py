@@ -116,6 +116,29 @@ def test_step_tables_give_the_steady_pressure(ideal):
     assert m.f1(4.0, 0.0) > 0 and m.f1(4.0, 5e5) < 0
 
 
+def test_valve_rate_is_eqs_4_17_and_4_20():
+    """The one home of the rate law: each branch, the valve's choice between them, and the
+    supply factor on a rising rate only (also one on the eq. 4.20 branch)."""
+    from platform_ctrl.actuator_model import EITHER, FILL, VENT, load_identified, valve_rate
+    k1, k2, k3, l2, l3 = 1e5, 8.0, 2e5, 6.0, 3.2e5
+    for p in (0.0, 2.9e5, 3.1e5, 4e5):
+        rise, fall = k2 * (k1 + k3 - p), l2 * (l3 - p)
+        assert valve_rate(k1, k2, k3, l2, l3, p, FILL) == rise
+        assert valve_rate(k1, k2, k3, l2, l3, p, VENT) == fall
+        either = rise if rise > 0.0 else fall
+        assert valve_rate(k1, k2, k3, l2, l3, p) == either
+        assert valve_rate(k1, k2, k3, l2, l3, p, EITHER, 1.2) == (1.2 * either if either > 0.0 else either)
+    # between k1 + k3 and l3 the valve follows eq. 4.20 upwards: the supply still feeds it
+    assert valve_rate(k1, k2, k3, l2, l3, 3.1e5, EITHER, 0.5) == pytest.approx(0.5 * l2 * (l3 - 3.1e5))
+    # the model's prediction uses it: a constant supply factor scales what rises
+    m = load_identified()[0]
+    u = np.full(200, 5.8)
+    s = np.zeros(200)
+    p1 = m.predict_pressure(u, s, 1e5, 1e-3)
+    p2 = m.predict_pressure(u, s, 1e5, 1e-3, f1_gain=np.full(200, 1.1))
+    assert np.all(np.diff(p1) > 0) and np.all(p2[1:] > p1[1:])
+
+
 def test_inverse_f1_inverts_f1(ideal):
     m = ideal[0].model
     for p in (0.5e5, 2e5, 3.5e5, 5e5):
@@ -191,6 +214,7 @@ def test_bad_records_are_named(tmp_path, ideal):
 
 # ------------------------------------------------------------------ CLI
 
+@pytest.mark.slow          # 3 strokes and shorter holds in the default suite: tests/test_short_runs.py
 def test_cli_identify_quick_writes_a_model_and_refits_its_records(tmp_path, capsys):
     out = tmp_path / "id"
     assert main(["identify", "--quick", "--actuator", "1", "--out", str(out), "--save-data"]) == 0

@@ -128,7 +128,7 @@ def test_spread_is_seeded_and_sensors_quantise():
     assert np.ptp(a.P[:, 0]) > 0.0
     m = a.step(np.full(6, 5.0))
     lsb = 2500.0 / 65535
-    assert np.allclose((m["Q"] + 1250.0) / lsb, np.round((m["Q"] + 1250.0) / lsb), atol=1e-6)
+    assert np.allclose((m.Q + 1250.0) / lsb, np.round((m.Q + 1250.0) / lsb), atol=1e-6)
     # the supply wanders inside 6.1-7.0 bar (gauge)
     p = np.array([a.supply(t) for t in np.linspace(0, 600, 2000)]) - pn.P_ATM
     assert p.min() >= 6.1e5 - 1 and p.max() <= 7.0e5 + 1 and np.ptp(p) > 0.2e5
@@ -187,7 +187,7 @@ def test_platform_rig_starts_balanced_on_the_shaft():
     for _ in range(20):
         m = rig.step(np.full(6, 5.0))
     assert np.all(np.abs(rig.strokes()) < 1e-4)      # the shaft holds the TCP
-    assert m["Q"].shape == (6,) and np.all(np.isfinite(m["Q"]))
+    assert m.Q.shape == (6,) and np.all(np.isfinite(m.Q))
 
 
 def test_c5c6_model_as_the_specimen():

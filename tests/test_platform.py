@@ -154,10 +154,14 @@ def test_platform_dynamics_statics(g):
     q = dyn.configuration(np.eye(3), g.p_EE0)
     R, p = dyn.tcp_pose(q)
     assert p == pytest.approx(g.p_EE0)
-    # legs holding the weight: the acceleration vanishes
-    w = np.array([0, 0, g.mass * 9.81, 0, 0, 0]) + np.concatenate([[0, 0, 0], np.cross(g.com_P - [0, 0, g.h_EE], [0, 0, g.mass * 9.81])])
-    Q = ks.leg_forces(g, R, p, w)
+    # legs holding the weight: the acceleration vanishes, at the neutral pose and tilted
+    Q = ks.leg_forces(g, R, p, g.weight_wrench(R, p))
     a = dyn.acceleration(q, np.zeros(6), Q)
     assert np.abs(a).max() < 1e-9
+    R_t, p_t = ks.pose_matrix(np.r_[g.p_EE0 + [1e-3, -1e-3, 0.0], 0.1, -0.08, 0.05])
+    q_t = dyn.configuration(R_t, p_t)
+    a_t = dyn.acceleration(q_t, np.zeros(6), ks.leg_forces(g, R_t, p_t, g.weight_wrench(R_t, p_t)))
+    assert np.abs(a_t).max() < 1e-9
+    assert g.mass_diag == pytest.approx([g.mass] * 3 + list(np.diag(g.inertia)))
     a_free = dyn.acceleration(q, np.zeros(6), np.zeros(6))
     assert a_free[2] == pytest.approx(-9.81)

@@ -316,7 +316,7 @@ BROKEN = [
     ('[limits]', '[specimen]\ntype = "sprung"\n[limits]', ["[specimen]", "did you mean 'spring'"]),
     ('name = "t"\n', '', ["missing key 'name'"]),
     ('[[segment]]\ntype = "ramp"', '[[segment]]\ntype = "step"\n"pt1 [s]" = 1.0', ["'duration [s]'", "shorter than 5 x pt1"]),
-    ('"Fz [N]" = -49.0', '"Fz [N]" = -49.0\n"Fx [N]" = 1e6', ["[preload]", "Fx reaches 1e+06 N", "Table 3.6"]),
+    ('"Fz [N]" = -49.0', '"Fz [N]" = -49.0\n"Fx [N]" = 1e6', ["[preload]", "Fx reaches 1e+06 N", "default limit"]),
     ('"duration [s]" = 2.0', '"duration [s]" = 2.0\n[[segment.body]]\ntype = "hold"', ["[[segment]] #1", "'body'", "unknown key"]),
     ('name = "t"', 'name = "t"\n"x = 1', ["not valid TOML"]),
 ]
@@ -334,26 +334,64 @@ def test_malformed_protocol_names_the_field(tmp_path, old, new, expect):
         assert s in msg, msg
 
 
-def test_load_beyond_table_3_6_is_refused(tmp_path):
+WRENCH_BASE = '''
+name = "w"
+mode = "wrench"
+frame = "tcp"
+[limits]
+"Fz [N]" = 3000.0
+[specimen]
+type = "shaft"
+[[segment]]
+type = "step"
+"duration [s]" = 5.0
+"Fz [N]" = FZ
+'''
+
+
+def test_load_beyond_the_platforms_capability_is_refused(tmp_path):
     cap = platform_capability()
-    assert cap[2, 0] == pytest.approx(-1117.0) and cap[2, 1] == pytest.approx(2734.7)
-    assert cap[4, 1] == pytest.approx(57.9)
-    # within any declared limit but beyond the platform: Fz = -1200 N < -1117 N
-    text = BASE.replace('"Fz [N]" = -49.0', '"Fz [N]" = -1200.0')
-    with pytest.raises(ParameterError, match=r"Fz reaches -1200 N, beyond the platform's wrench capability "
-                                             r"-1117\.\.2734\.7 N \(thesis Table 3\.6"):
-        load_protocol(_write(tmp_path, text))
-    # a cycle whose peak (not its start) leaves the capability: 40 + 20 Nm > 57.9 Nm
-    text = BASE.replace('[limits]\n"My [Nm]" = 2.7', '').replace('"My [Nm]" = 1.8', '"My [Nm]" = 40.0') \
-               .replace('"amplitude [Nm]" = 0.5', '"amplitude [Nm]" = 20.0').replace('"duration [s]" = 2.0', '"duration [s]" = 20.0')
-    with pytest.raises(ParameterError, match=r"\[\[segment\]\] #2 .*My reaches 60 Nm.*Table 3\.6"):
-        load_protocol(_write(tmp_path, text))
-    # just inside passes
-    ok = text.replace('"amplitude [Nm]" = 20.0', '"amplitude [Nm]" = 17.0')
-    assert load_protocol(_write(tmp_path, ok)).envelope[4, 1] == pytest.approx(57.0)
+    # the computed Table 3.6 in this project's signs: +Fz up, so the large side is the pull down
+    assert cap[2, 0] < -2000.0 and 1000.0 < cap[2, 1] < 1200.0
+    # tcp frame: the target is the leg wrench itself
+    over = WRENCH_BASE.replace("FZ", f"{cap[2, 1] + 50.0:.1f}")
+    with pytest.raises(ParameterError, match=r"Fz of the leg wrench for this load reaches .* beyond the "
+                                             r"platform's guaranteed wrench"):
+        load_protocol(_write(tmp_path, over))
+    assert load_protocol(_write(tmp_path, WRENCH_BASE.replace("FZ", f"{cap[2, 1] - 50.0:.1f}"))).duration > 0
+    # segment frame: the load on C5 moves to the TCP (either sign, the platform's weight added)
+    big = BASE.replace('[limits]\n"My [Nm]" = 2.7', '[limits]\n"My [Nm]" = 80.0')
+    inside = big.replace('"My [Nm]" = 1.8', f'"My [Nm]" = {0.8 * cap[4, 1]:.1f}').replace('"duration [s]" = 2.0', '"duration [s]" = 20.0')
+    assert load_protocol(_write(tmp_path, inside)).envelope[4, 1] == pytest.approx(0.8 * cap[4, 1] + 0.5, abs=0.1)
+    # a cycle whose peak (not its start) leaves the capability
+    peak = inside.replace('"amplitude [Nm]" = 0.5', f'"amplitude [Nm]" = {0.4 * cap[4, 1]:.1f}') \
+                 .replace('"frequency [Hz]" = 0.5', '"frequency [Hz]" = 0.05')
+    with pytest.raises(ParameterError, match=r"\[\[segment\]\] #2 .*My of the leg wrench .* beyond the platform"):
+        load_protocol(_write(tmp_path, peak))
     # another capability table can be passed in
-    with pytest.raises(ParameterError, match="Table 3.6"):
-        parse_protocol(ok, capability=np.tile([-50.0, 50.0], (6, 1)))
+    small = np.array([[-1e4, 1e4]] * 3 + [[-5.0, 5.0]] * 3)
+    with pytest.raises(ParameterError, match="My of the leg wrench .* beyond the platform's guaranteed wrench -5..5 Nm"):
+        parse_protocol(inside, capability=small)
+
+
+def test_limits_default_from_the_mode_and_bounds_hold():
+    from spinehil.hil.protocol import MAX_DURATION_S, MAX_FREQUENCY_HZ, default_limits
+    w, m = default_limits("segment")
+    q = parse_protocol(BASE.replace('[limits]\n"My [Nm]" = 2.7', ''))
+    assert set(q.limits.defaulted) == set(AXES) | {"x", "y", "z", "phix", "phiy", "phiz"}
+    assert q.limits.wrench == pytest.approx(w) and q.limits.motion == pytest.approx(m)
+    assert np.all(np.isfinite(q.limits.motion)) and np.all(np.isfinite(q.limits.wrench))
+    with pytest.raises(ParameterError, match="beyond the default limit"):
+        parse_protocol(BASE.replace('[limits]\n"My [Nm]" = 2.7', '').replace('"My [Nm]" = 1.8', '"My [Nm]" = 20.0'))
+    fast = BASE.replace('"frequency [Hz]" = 0.5', f'"frequency [Hz]" = {2 * MAX_FREQUENCY_HZ}')
+    with pytest.raises(ParameterError, match="beyond the 2 Hz"):
+        parse_protocol(fast)
+    long = BASE.replace('"duration [s]" = 2.0', f'"duration [s]" = {MAX_DURATION_S + 1:.0f}')
+    with pytest.raises(ParameterError, match="a run may last"):
+        parse_protocol(long)
+    steep = BASE.replace('"duration [s]" = 2.0', '"duration [s]" = 0.01')
+    with pytest.raises(ParameterError, match=r"My changes at 180 Nm/s, beyond the 20 Nm/s"):
+        parse_protocol(steep)
 
 
 def test_repeat_and_nested_errors(tmp_path):

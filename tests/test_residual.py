@@ -35,9 +35,9 @@ def _reduction(rep, effect):
 
 
 @pytest.mark.parametrize("effect, param, truth_value, rel", [
-    ("transport_delay", "delay_s", 0.012, 0.05),
-    ("valve_dynamics", "f_Hz", 8.0, 0.05),
-    ("hysteresis", None, None, None),
+    pytest.param("transport_delay", "delay_s", 0.012, 0.05, marks=pytest.mark.slow),   # 30 s record: test_short_runs
+    pytest.param("valve_dynamics", "f_Hz", 8.0, 0.05, marks=pytest.mark.slow),
+    pytest.param("hysteresis", None, None, None, marks=pytest.mark.slow),
     ("drift", "tau_s", 40.0, 0.1),
     ("sensor_gain", None, None, None),
 ])
@@ -65,6 +65,7 @@ def test_actuator_gain_parameters(tmp_path):
     ("viscous", "viscous_friction"),
     ("coulomb", "coulomb_friction"),
 ])
+@pytest.mark.slow  # 30 s record in the default suite: tests/test_short_runs.py
 def test_vertebra_effect_is_found(tmp_path, effect, name):
     rep, _ = _analyse(tmp_path, "vertebra", [effect])
     assert rep["verdict"] == "effect found"
@@ -84,6 +85,7 @@ def test_null_case_claims_nothing(tmp_path, kind):
     assert all(v["noise"] for v in rep["noise"].values())
 
 
+@pytest.mark.slow  # 30 s record in the default suite: tests/test_short_runs.py
 def test_two_effects_at_once_actuator(tmp_path):
     rep, _ = _analyse(tmp_path, "actuator", ["transport_delay", "drift"])
     names = [e["name"] for e in rep["effects"]]
@@ -91,6 +93,7 @@ def test_two_effects_at_once_actuator(tmp_path):
     assert _reduction(rep, "transport_delay")["p1"] >= TARGET and _reduction(rep, "drift")["Q1"] >= TARGET
 
 
+@pytest.mark.slow  # 30 s record in the default suite: tests/test_short_runs.py
 def test_two_effects_at_once_vertebra(tmp_path):
     rep, _ = _analyse(tmp_path, "vertebra", ["stiffening", "sensor_gain"])
     assert {e["name"] for e in rep["effects"]} == {"stiffening", "sensor_gain"}
@@ -127,27 +130,36 @@ def test_cli_json_report_and_augmented_model_round_trip(tmp_path):
     assert rep2["verdict"] == "no missing effect"
 
 
-def test_recording_and_mat_inputs(tmp_path):
-    """An MCAP recording of this project and a MATLAB file give the same answer as the CSV."""
-    from scipy.io import savemat
-
+def record_actuator_channels(ch, folder):
+    """A project recording (MCAP, key "key" in folder/run.key) of actuator 1's channels ``ch``,
+    the rig's sensors and the controller's valves, actuators 2..6 still; its path."""
     from spinehil.hil.messages import Codec, keys
     from spinehil.hil.recorder import Recorder
-    ch, _ = synth.actuator_data(effects=["drift"], seed=7, n_actuators=1)
     n = len(ch["t"])
     k = keys("sim")
     codec = Codec(b"key")
-    (tmp_path / "run.key").write_bytes(b"key")
-    path = tmp_path / "run.mcap"
+    (folder / "run.key").write_bytes(b"key")
+    path = folder / "run.mcap"
     zeros = np.zeros(5)
     with Recorder(path, {"rig": "sim"}, key=b"key") as rec:
         for i in range(n):
             t = float(ch["t"][i])
-            rec.write(k["sensors"], codec.encode("sensors", i, t, {
+            rec.write(k["sensors"], codec.for_source("rig").encode("sensors", i, t, {
                 "Q": np.r_[ch["Q1"][i], zeros], "p": np.r_[ch["p1"][i], zeros + 2e5],
                 "s": np.r_[ch["s1"][i], zeros], "saturated": np.zeros(18)}))
             u_next = ch["u1"][min(i + 1, n - 1)]          # the command sent after sample i
-            rec.write(k["valves"], codec.encode("valves", i, t, {"u": np.r_[u_next, zeros + 5.0]}))
+            rec.write(k["valves"], codec.for_source("controller").encode("valves", i, t,
+                                                                         {"u": np.r_[u_next, zeros + 5.0]}))
+    return path
+
+
+@pytest.mark.slow  # the inputs load as the CSV in the default suite: tests/test_short_runs.py
+def test_recording_and_mat_inputs(tmp_path):
+    """An MCAP recording of this project and a MATLAB file give the same answer as the CSV."""
+    from scipy.io import savemat
+
+    ch, _ = synth.actuator_data(effects=["drift"], seed=7, n_actuators=1)
+    path = record_actuator_channels(ch, tmp_path)
     rep, _, _ = run(str(path), "actuator")
     assert rep["effects"][0]["name"] == "drift" and rep["model_files"][0].endswith("actuator_1.toml")
     assert len(rep["before"]["channels"]) == 2           # actuators 2..6 never moved: left out
@@ -223,6 +235,7 @@ def test_noise_level_estimate_is_right_for_white_noise():
     assert math.isfinite(noise_sigma(np.zeros(100)))
 
 
+@pytest.mark.slow  # 30 s record in the default suite: tests/test_short_runs.py
 def test_supply_variation_found_when_the_supply_is_recorded(tmp_path):
     """The supply wanders +-15 % over 17 s; the record has its gauge (psup), the model ignores it."""
     rep, _ = _analyse(tmp_path, "actuator", ["supply_variation"], record_supply=True)
@@ -230,6 +243,7 @@ def test_supply_variation_found_when_the_supply_is_recorded(tmp_path):
     assert _reduction(rep, "supply_variation")["p1"] >= TARGET
 
 
+@pytest.mark.slow  # 30 s record in the default suite: tests/test_short_runs.py
 def test_effect_outside_the_library_is_located(tmp_path):
     """A force offset of 8 N above 3.5 bar (a regime no candidate has): not called noise, and
     the detectors place it: the residual's regime is a pressure quartile."""

@@ -23,7 +23,7 @@ Conventions, as :meth:`Segment.wrench`: SI units; the pose of C5 is that of
 K5 in K6 (``R_K6_K5``, ``p_K6_K5`` [m]); a twist is [v of the K5 origin
 (m/s), omega (rad/s)] in K6 axes; a wrench is [F (N), M (Nm)] exerted ON C5,
 the moment about the K5 origin, K6 axes. The parameter values and where they
-come from are in docs/implants.md (DECISION where no source gave them).
+come from are in docs/implants.md (with the reasons for those no source gave).
 """
 
 from __future__ import annotations
@@ -40,26 +40,27 @@ from numba import njit
 from spinehil.core.errors import InputError, SolverError
 from spinehil.core.spatial import cross, so3_exp, so3_left_jacobian_inv, so3_log, transport
 from vertebra_model.model import L_CHAR, ExternalLoad, Segment
-from vertebra_model.statics import MAX_ROTATION_RAD, MAX_TRANSLATION_M, load_curve, solve_equilibrium
+from vertebra_model.statics import damped_newton, load_curve, out_of_range, solve_equilibrium
 
 DEG = math.pi / 180.0
 
 # ----------------------------------------------------------------- parameters (SI)
 # Ball and socket (docs/implants.md, "Ball and socket").
-BALL_COR_BELOW_DISC_CENTRE_M = 4.0e-3   # DECISION: COR 4 mm below D along K6 z, in C6's body
-BALL_CONTACT_STIFFNESS_N_PER_M = 1.0e7  # DECISION: a ~1 mm UHMWPE lining, E A / t (docs/implants.md)
-BALL_CONTACT_DAMPING_NS_PER_M = 300.0   # DECISION: as the facet contact, b_f (thesis 2.2.2)
+# Values without a source are chosen, with the reasons, in the tables of docs/implants.md.
+BALL_COR_BELOW_DISC_CENTRE_M = 4.0e-3   # COR 4 mm below D along K6 z, in C6's body (chosen)
+BALL_CONTACT_STIFFNESS_N_PER_M = 1.0e7  # a ~1 mm UHMWPE lining, E A / t (chosen)
+BALL_CONTACT_DAMPING_NS_PER_M = 300.0   # as the facet contact, b_f (thesis 2.2.2)
 BALL_FRICTION_COEFFICIENT = 0.08        # CoCr on UHMWPE, lubricated: 0.065-0.099 (docs/implants.md)
-BALL_RADIUS_M = 6.0e-3                  # DECISION: ball radius of a cervical ball-and-socket disc
-BALL_STICK_ANGLE_RAD = 1.0e-3           # DECISION: pre-sliding (bristle) angle scale, 0.057 deg
+BALL_RADIUS_M = 6.0e-3                  # ball radius of a cervical ball-and-socket disc (chosen)
+BALL_STICK_ANGLE_RAD = 1.0e-3           # pre-sliding (bristle) angle scale, 0.057 deg (chosen)
 SLIP_FACTOR = 3.0                       # the bristle slips at 3 stick angles: tanh(3) = 99.5 % of mu F R
 SEATED_OFFSET_M = 0.5e-3                # beyond this socket-ball offset the socket is off its seat (report)
 
 # Elastomeric disc (docs/implants.md, "Elastomeric disc").
 ELASTO_AXIAL_N_PER_M = 600e3            # Dahl et al. 2011: PU nucleus, quasi-static 598 +- 23 N/mm
-ELASTO_SHEAR_N_PER_M = 50e3             # DECISION: ~ the natural disc's shear (Table 2.4: 50-73 N/mm)
-ELASTO_BENDING_NM_PER_RAD = 0.3 / DEG   # DECISION: 0.3 Nm/deg, in Table 2.4's range (0.21-0.33)
-ELASTO_TORSION_NM_PER_RAD = 0.3 / DEG   # DECISION: 0.3 Nm/deg (Table 2.4 AR: 0.42)
+ELASTO_SHEAR_N_PER_M = 50e3             # ~ the natural disc's shear (Table 2.4: 50-73 N/mm; chosen)
+ELASTO_BENDING_NM_PER_RAD = 0.3 / DEG   # 0.3 Nm/deg, in Table 2.4's range (0.21-0.33; chosen)
+ELASTO_TORSION_NM_PER_RAD = 0.3 / DEG   # 0.3 Nm/deg (Table 2.4 AR: 0.42; chosen)
 ELASTO_DAMPING_NS_PER_M = 1000.0        # as the thesis disc, b_r (de Jager)
 ELASTO_DAMPING_NMS_PER_RAD = 1.5        # as the thesis disc, b_phi (de Jager)
 
@@ -139,10 +140,11 @@ def _intact_unloaded_pose(facets: str) -> tuple[np.ndarray, np.ndarray]:
 def intact_reference_pose(segment: Segment | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The implanted neutral pose: the intact segment's unloaded equilibrium (R, p [m] of K5 in K6).
 
-    DECISION: an implant is inserted at the pose the intact segment rests in
-    without load (docs/vertebra_model.md item 9: x = -0.30 mm, z = +0.02 mm,
-    phi_y = -0.12 deg from the thesis neutral pose). ``segment``: the intact
-    segment (default: the default parameter set, cylinder facets; cached).
+    An implant is inserted at the pose the intact segment rests in without
+    load (docs/implants.md, "Reference pose"; docs/vertebra_model.md item 9:
+    x = -0.30 mm, z = +0.02 mm, phi_y = -0.12 deg from the thesis neutral
+    pose). ``segment``: the intact segment (default: the default parameter
+    set, cylinder facets; cached).
     """
     if segment is None:
         R, p = _intact_unloaded_pose("cylinder")
@@ -432,7 +434,7 @@ class BallSocketImplant:
     """A constrained ball-and-socket disc (ProDisc-C-like, metal on UHMWPE), SI parameters.
 
     ``centre``: centre of rotation [m, K6], fixed in C6 (default: 4 mm below
-    the model's disc centre D at the reference pose, DECISION); ``axis``: the
+    the model's disc centre D at the reference pose, docs/implants.md); ``axis``: the
     cup's axis (unit vector, K6 axes, at the reference pose; it turns with
     C5; default: K5's z axis, the normal of C5's lower endplate);
     ``contact_stiffness`` [N/m] (along the cup axis) and ``contact_damping``
@@ -622,21 +624,6 @@ def _implant_tau(seg: Segment, implant, q: np.ndarray, state):
     return J_K5.T @ w, w, new_state
 
 
-def _scaled(r: np.ndarray) -> np.ndarray:
-    return np.concatenate([r[:3], r[3:] / L_CHAR])
-
-
-def _out_of_range(q: np.ndarray) -> str | None:
-    """Why q is outside the model's range (statics.MAX_*), or None."""
-    if not np.all(np.isfinite(q)):
-        return "a non-finite pose"
-    t, a = np.abs(q[:3]).max(), np.abs(q[3:]).max()
-    if t > MAX_TRANSLATION_M or a > MAX_ROTATION_RAD:
-        return (f"{t * 1e3:.2f} mm, {math.degrees(a):.1f} deg (range |translation| <= "
-                f"{MAX_TRANSLATION_M * 1e3:.0f} mm, |rotation| <= {math.degrees(MAX_ROTATION_RAD):.0f} deg)")
-    return None
-
-
 def _residual(tissues: Segment, implant, q, row, state, jacobian: bool, h: float = 1e-7):
     """r = tau_tissues + tau_load + tau_implant [N, Nm], K = -dr/dq (tissues analytic, implant by
     central differences), force scale [N] and the implant's state at q."""
@@ -655,43 +642,18 @@ def _residual(tissues: Segment, implant, q, row, state, jacobian: bool, h: float
 
 
 def _newton(tissues, implant, load: ExternalLoad, q0, state, tol, max_iter=60):
-    """Damped Newton; an iterate out of range is cut back, and if it stays out the step fails.
+    """:func:`~vertebra_model.statics.damped_newton` on the implanted residual; an iterate
+    out of range is cut back, and if it stays out the step fails.
 
     Returns (q, iterations, converged, r, relative residual, state, why out of range or None).
     """
     row = load.row
-    q = q0.copy()
-    r, K, scale, st = _residual(tissues, implant, q, row, state, True)
-    s = _scaled(r)
-    merit = float(s @ s)
-    it, converged = 0, False
-    for it in range(max_iter + 1):
-        if math.sqrt(merit) < tol * max(scale, 1e-12):
-            converged = True
-            break
-        if it == max_iter:
-            break
-        try:
-            dq = np.linalg.solve(K, r)
-        except np.linalg.LinAlgError:
-            break
-        alpha = 1.0
-        while True:
-            q_try = q + alpha * dq
-            why = _out_of_range(q_try)
-            if why is not None:
-                if alpha < 1.0 / 64:
-                    return q, it, False, r, math.sqrt(merit) / max(scale, 1e-12), st, why
-                alpha *= 0.5
-                continue
-            r_t, K_t, scale_t, st_t = _residual(tissues, implant, q_try, row, state, True)
-            s = _scaled(r_t)
-            merit_t = float(s @ s)
-            if merit_t <= (1.0 - 1e-4 * alpha) * merit or alpha < 1.0 / 64:
-                break
-            alpha *= 0.5
-        q, r, K, scale, merit, st = q_try, r_t, K_t, scale_t, merit_t, st_t
-    return q, it, converged, r, math.sqrt(merit) / max(scale, 1e-12), st, None
+
+    def residual(q):
+        return _residual(tissues, implant, q, row, state, True)
+
+    res = damped_newton(residual, q0, tol, max_iter, out_of_range)
+    return res.q, res.iterations, res.converged, res.residual, res.relative, res.extra, res.why
 
 
 def implanted_equilibrium(tissues: Segment, implant, load, q0: np.ndarray | None = None,

@@ -130,8 +130,8 @@ def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
     u = c^T n2 + r1 sin(alpha) (smooth, where coal's EPA on the curved rim jumps
     by ~1e-9 m between polytope facets); elsewhere (edge-edge) coal's depth
     stands. The point moves along the penetrating cylinder's radius from the mid
-    face centre (DECISION: the midpoint of the two face centres, so nothing
-    jumps when the penetrated face changes near parallel) to its rim by
+    face centre (the midpoint of the two face centres, so nothing jumps when
+    the penetrated face changes near parallel; docs/vertebra_model.md) to its rim by
     beta = 1 - exp(-C sin alpha) (eq. 2.6).
     Returns (force_dir, point, dpoint (3, 6), dnormal (3, 6), sin_alpha,
     depth, depth normal, depth witness): d(depth) = -depth_normal . dx(witness).

@@ -6,6 +6,8 @@ differences). Globalised by a backtracking line search on |r|^2 and, when a
 full step of load fails, by load stepping (bisection of the load increment),
 so it converges through facet contact on/off and ligament slack/taut kinks.
 Raises :class:`SolverError` instead of returning a pose it cannot vouch for.
+:func:`damped_newton` is the one Newton of the model: the implanted
+equilibrium (:mod:`vertebra_model.implants`) calls it with its own residual.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -54,28 +57,65 @@ class Equilibrium:
         return self.segment.evaluate(self.q, tangent=True, load=self.load)
 
 
-def _check_range(q: np.ndarray, load: ExternalLoad) -> None:
+def out_of_range(q: np.ndarray) -> str | None:
+    """Why the joint coordinates q [m, rad] lie outside the model's range
+    (:data:`MAX_TRANSLATION_M`, :data:`MAX_ROTATION_RAD`), or None if inside."""
     if not np.all(np.isfinite(q)):
-        raise SolverError(f"solver produced a non-finite pose for load F={load.force} N, M={load.moment} Nm")
+        return "a non-finite pose"
     t, a = np.abs(q[:3]).max(), np.abs(q[3:]).max()
     if t > MAX_TRANSLATION_M or a > MAX_ROTATION_RAD:
+        return (f"{t * 1e3:.2f} mm, {math.degrees(a):.1f} deg (range |translation| <= "
+                f"{MAX_TRANSLATION_M * 1e3:.0f} mm, |rotation| <= {math.degrees(MAX_ROTATION_RAD):.0f} deg)")
+    return None
+
+
+def _check_range(q: np.ndarray, load: ExternalLoad) -> None:
+    """Raise :class:`SolverError` if q is outside the model's range (the load cannot be carried)."""
+    if not np.all(np.isfinite(q)):
+        raise SolverError(f"solver produced a non-finite pose for load F={load.force} N, M={load.moment} Nm")
+    why = out_of_range(q)
+    if why is not None:
         raise SolverError(
             f"load F={np.round(load.force, 3).tolist()} N, M={np.round(load.moment, 4).tolist()} Nm "
-            f"cannot be carried within the model's range (|translation| <= "
-            f"{MAX_TRANSLATION_M * 1e3:.0f} mm, |rotation| <= {math.degrees(MAX_ROTATION_RAD):.0f} deg): "
-            f"the iterate reached {t * 1e3:.2f} mm, {math.degrees(a):.1f} deg")
+            f"cannot be carried within the model's range: the iterate reached {why}")
 
 
-def newton(segment: Segment, load: ExternalLoad, q0: np.ndarray, tol: float = RESIDUAL_TOL,
-           max_iter: int = 40) -> tuple[np.ndarray, int, bool, np.ndarray, float]:
-    """Damped Newton-Raphson from q0.
+class NewtonResult(NamedTuple):
+    """The end of a :func:`damped_newton` run."""
 
-    Returns (q, iterations, converged, residual r [N, Nm], relative residual).
+    q: np.ndarray            # the last accepted iterate [m, rad]
+    iterations: int
+    converged: bool
+    residual: np.ndarray     # r at q [N x3, Nm x3]
+    relative: float          # |r| (moments over L_CHAR) / the force scale at q
+    extra: Any               # what the residual function returned beside r, K and the scale, at q
+    why: str | None          # why a step failed on the model's range (range_check's answer), else None
+
+
+# Armijo backtracking: accept a step that lowers |r|^2 by 1e-4 alpha of itself; the
+# step is halved down to 1/64 of the Newton step, then taken whatever it gives.
+ARMIJO = 1e-4
+MIN_STEP = 1.0 / 64
+
+
+def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, float, Any]],
+                  q0: np.ndarray, tol: float = RESIDUAL_TOL, max_iter: int = 40,
+                  range_check: Callable[[np.ndarray], str | None] | None = None) -> NewtonResult:
+    """Damped Newton-Raphson for r(q) = 0 (thesis 2.3.3), the one solver of the statics.
+
+    ``residual(q)`` -> (r [N x3, Nm x3], K = -dr/dq, force scale [N], extra):
+    the residual, its tangent, the magnitude of the forces in play and any
+    state that goes with q (returned with the accepted iterate). The step
+    dq = K^-1 r is damped by Armijo backtracking on |r|^2 with the moments
+    scaled by L_CHAR; converged when that norm is below ``tol`` x the force
+    scale. ``range_check(q)``: None if the trial iterate q may be evaluated,
+    else why not (a trial outside is halved; below 1/64 of the step the run
+    fails with that reason); it may also raise. Stops on a singular K or
+    after ``max_iter`` steps (not converged).
     """
-    row = load.row
-    q = q0.copy()
-    tau, K, scale = segment.static_residual(q, row)
-    s = _scaled(tau)
+    q = np.asarray(q0, dtype=float).copy()
+    r, K, scale, extra = residual(q)
+    s = _scaled(r)
     merit = float(s @ s)
     converged, it = False, 0
     for it in range(max_iter + 1):
@@ -85,21 +125,46 @@ def newton(segment: Segment, load: ExternalLoad, q0: np.ndarray, tol: float = RE
         if it == max_iter:
             break
         try:
-            dq = np.linalg.solve(K, tau)
+            dq = np.linalg.solve(K, r)
         except np.linalg.LinAlgError:
             break
         alpha = 1.0
         while True:
             q_try = q + alpha * dq
-            _check_range(q_try, load)
-            tau_t, K_t, scale_t = segment.static_residual(q_try, row)
-            s = _scaled(tau_t)
+            why = None if range_check is None else range_check(q_try)
+            if why is not None:
+                if alpha < MIN_STEP:
+                    return NewtonResult(q, it, False, r, math.sqrt(merit) / max(scale, 1e-12), extra, why)
+                alpha *= 0.5
+                continue
+            r_t, K_t, scale_t, extra_t = residual(q_try)
+            s = _scaled(r_t)
             merit_t = float(s @ s)
-            if merit_t <= (1.0 - 1e-4 * alpha) * merit or alpha < 1.0 / 64:
+            if merit_t <= (1.0 - ARMIJO * alpha) * merit or alpha < MIN_STEP:
                 break
             alpha *= 0.5
-        q, tau, K, scale, merit = q_try, tau_t, K_t, scale_t, merit_t
-    return q, it, converged, tau, math.sqrt(merit) / max(scale, 1e-12)
+        q, r, K, scale, merit, extra = q_try, r_t, K_t, scale_t, merit_t, extra_t
+    return NewtonResult(q, it, converged, r, math.sqrt(merit) / max(scale, 1e-12), extra, None)
+
+
+def newton(segment: Segment, load: ExternalLoad, q0: np.ndarray, tol: float = RESIDUAL_TOL,
+           max_iter: int = 40) -> tuple[np.ndarray, int, bool, np.ndarray, float]:
+    """:func:`damped_newton` on the segment's static residual under ``load`` from q0 [m, rad];
+    an iterate outside the model's range raises :class:`SolverError`.
+
+    Returns (q, iterations, converged, residual r [N, Nm], relative residual).
+    """
+    row = load.row
+
+    def residual(q):
+        return (*segment.static_residual(q, row), None)
+
+    def range_check(q):
+        _check_range(q, load)
+        return None
+
+    res = damped_newton(residual, q0, tol, max_iter, range_check)
+    return res.q, res.iterations, res.converged, res.residual, res.relative
 
 
 def solve_equilibrium(segment: Segment, load: ExternalLoad, q0: np.ndarray | None = None,

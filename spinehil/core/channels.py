@@ -124,10 +124,16 @@ def read_csv(path: str | Path) -> Channels:
     path = Path(path)
     where = str(path)
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8") as f:
             rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
     except OSError as exc:
         raise InputError(f"{where}: cannot read: {exc}") from None
+    except UnicodeDecodeError as exc:
+        line = path.read_bytes()[:exc.start].count(b"\n") + 1
+        raise InputError(f"{where}: line {line}: not UTF-8 text (byte {exc.object[exc.start]:#04x}); "
+                         "a channel CSV is UTF-8 or ASCII") from None
+    except csv.Error as exc:
+        raise InputError(f"{where}: not a CSV file: {exc}") from None
     if len(rows) < 2:
         raise InputError(f"{where}: needs a header line and at least one data line")
     names, factors, _ = parse_header(rows[0], where)

@@ -76,12 +76,19 @@ def to_si(value: float, unit: str, dimension: str, where: str) -> float:
     return value * factor
 
 
-def parse_finite(text: str, label: str, hint: str = "") -> float:
-    """A finite number from text; InputError naming ``label`` otherwise."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise InputError(f"{label}: {text!r} is not a number{hint}") from None
+_NUMBER = re.compile(r"^\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")
+
+
+def parse_finite(text: str, label: str, hint: str = "", bound: float | None = None) -> float:
+    """A finite decimal number from text (``12``, ``-1.5e3``; not ``1_000``, ``inf``, ``nan`` or
+    hexadecimal), at most ``bound`` in magnitude if given; InputError naming ``label`` otherwise."""
+    if text.strip().lstrip("+-").lower() in ("inf", "infinity", "nan"):
+        raise InputError(f"{label}: {text!r} is not finite")
+    if not _NUMBER.match(text):
+        raise InputError(f"{label}: {text!r} is not a number (a decimal number such as 12 or -1.5e3){hint}")
+    x = float(text)
     if not math.isfinite(x):
         raise InputError(f"{label}: {text!r} is not finite")
+    if bound is not None and abs(x) > bound:
+        raise InputError(f"{label}: {text!r} is beyond +-{bound:g}{hint}")
     return x

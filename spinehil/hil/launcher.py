@@ -1,13 +1,14 @@
 """Start, watch and stop one HIL run over Zenoh (``spinehil demo``, ``spinehil run``).
 
+Before anything starts, the protocol's predicted motion is checked (:mod:`spinehil.hil.preflight`).
 The processes (each ``python -m spinehil.hil.realtime NODE`` or
 ``python -m spinehil.hil.recorder``) get a fresh run token (a random HMAC key in a
-0600 file in the run folder), the supervisor listens on a free loopback port
+0600 file in the run folder) and a fresh run id; the supervisor listens on a free loopback port
 and the others connect to it. The supervisor starts the protocol once every
 process of the run has declared its liveliness token. This process shows the
 progress live, stops everything at the end (SIGTERM; SIGKILL after 5 s),
 summarises the recording, exports it to CSV and plots target against
-measured wrench.
+measured wrench. The summary's ``outcome`` says how the run ended (:func:`outcome`).
 """
 
 from __future__ import annotations
@@ -23,18 +24,18 @@ from pathlib import Path
 import numpy as np
 
 from spinehil.core.errors import InputError
-from spinehil.hil.messages import STATES, Codec, keys
+from spinehil.hil.messages import STATES, Codec, keys, new_run_id
+from spinehil.hil.transport import new_key_file, session
 
 
 # SCHED_FIFO priorities of a run with rt_priority: the force loop first, then the rig's
 # sampling; the model, supervisor, recorder and display share what is left
 RT_PRIORITY = {"controller": 80, "rig": 70}
-# DECISION: under the normal scheduler the recorder runs at nice 10, so that on a
-# busy machine the 1 kHz loop (rig, controller, model) wins the CPU and the recorder
-# works off its zenoh FIFO (2^18 samples) a little later: on this 2-core machine
-# periods > 2 ms fell from 2.8 % to 1.4 %, the recorder still lagged at most 30 ms
-# and lost nothing. Not with --rt: beside two SCHED_FIFO loops a niced recorder fell
-# 340 ms behind (p99), more than a SIGKILL may lose (one flush, 100 ms).
+# Under the normal scheduler the recorder runs at nice 10, so that on a busy machine the
+# 1 kHz loop (rig, controller, model) wins the CPU and the recorder works off its zenoh
+# FIFO (2^18 samples) a little later; not with --rt, where beside two SCHED_FIFO loops a
+# niced recorder falls behind by more than a SIGKILL may lose (one flush, 100 ms)
+# (docs/hil.md, "Cheaper hot paths, recorder niced").
 NICE = {"recorder": 10}
 
 
@@ -54,45 +55,56 @@ def _spawn(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
 def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: str = "sim",
             replay: str | None = None, facets: str = "cylinder", progress: bool = True,
             effects: str = "all", timeout_s: float = 600.0, deadline_ms: float = 15.0,
-            implant: str | None = None, rt_priority: bool = False, router: bool = False) -> dict:
+            implant: str | None = None, rt_priority: bool = False, router: bool = False,
+            models: str | None = None, linger_s: float = 0.5, inject=None) -> dict:
     """One run; returns the summary (also written to OUT/summary.json). ``implant``
     (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen).
     ``rt_priority``: run rig and controller under SCHED_FIFO (:data:`RT_PRIORITY`) where the
     system allows it (Linux, CAP_SYS_NICE); the others keep the normal scheduler. Without it
     the recorder runs niced (:data:`NICE`). ``router``: the processes in zenoh client mode
     through a router process (the several-hosts configuration of docs/interfaces.md, here
-    on loopback) instead of peer to peer."""
-    from spinehil.hil.lockstep import implant_name
+    on loopback) instead of peer to peer. ``models``: a folder of identified actuator models
+    the controller uses (``spinehil identify --out DIR``; default the shipped ones).
+    Raises ParameterError before anything starts when the protocol's predicted motion passes
+    its limits (:func:`spinehil.hil.preflight.check`). ``linger_s`` [s]: how long the processes
+    go on after the run ended (done or safe) before they are stopped; ``inject``: called once,
+    in a thread, when the run is running, as ``inject(procs, run)`` with ``run`` a dict of
+    ``key``, ``run_id``, ``endpoint``, ``rig``, ``out`` (``spinehil bench faults``)."""
+    from spinehil.hil.assembly import process_name, roles
     from spinehil.hil.protocol import load_protocol
+    from spinehil.hil.specimens import implant_name
+    from spinehil.hil.preflight import check
     proto = load_protocol(protocol_name)
     mode = mode or proto.mode
     implant = implant_name(proto, implant)
+    preflight = check(proto, mode, implant if mode == "implant" else None, facets)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    key = os.urandom(16).hex().encode()
     key_file = out / "run.key"
-    fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    os.write(fd, key)
-    os.close(fd)
+    key = new_key_file(key_file)
+    run_id = new_run_id()
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    common = ["--rig", rig, "--key-file", str(key_file), "--connect", ep]
+    common = ["--rig", rig, "--key-file", str(key_file), "--run-id", run_id.hex(), "--connect", ep]
+    timing = ["--deadline-ms", str(deadline_ms)]
     if router:
         common += ["--zenoh-mode", "client"]
-    names = ["rig", "controller", "recorder"] + (["model"] if mode in ("virtual", "implant") else [])
+    nodes = [r for r in roles(mode) if r != "supervisor"]        # rig, controller[, model]
+    names = nodes[:2] + ["recorder"] + nodes[2:]
     rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
-    alive_names = {"rig": "rig", "controller": "controller", "recorder": "recorder",
-                   "model": f"model-{facets}"}
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.time()
     if router:
-        procs["router"] = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep], out / "router.log")
+        procs["router"] = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep, "--key-file", str(key_file)],
+                                 out / "router.log")
         time.sleep(0.3)
     procs["supervisor"] = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
+                                  "--run-id", run_id.hex(),
                                   *(["--zenoh-mode", "client", "--connect", ep] if router else ["--listen", ep]),
                                   "--protocol", protocol_name, "--mode", mode,
-                                  "--expect", ",".join(alive_names[n] for n in names if n != "recorder"),
+                                  "--expect", ",".join(process_name(n) for n in nodes),
                                   "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
+                                  "--linger", str(linger_s),
                                   *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
                                     if rt_priority and "supervisor" in RT_PRIORITY else [])],
                                  out / "supervisor.log")
@@ -102,36 +114,63 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
                     "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001"]
         elif n == "rig":
-            args = ["-m", "spinehil.hil.realtime", "rig", *common, "--mode", mode, "--effects", effects,
-                    "--implant", implant, *rt[n]]
+            args = ["-m", "spinehil.hil.realtime", "rig", *common, *timing, "--mode", mode, "--effects", effects,
+                    "--implant", implant, "--protocol", protocol_name, *rt[n]]
             if replay:
                 args += ["--replay", replay]
         elif n == "model":
-            args = ["-m", "spinehil.hil.realtime", "model", *common, "--mode", mode, "--facets", facets,
+            args = ["-m", "spinehil.hil.realtime", "model", *common, *timing, "--mode", mode, "--facets", facets,
                     "--implant", implant, *rt[n]]
         else:
-            args = ["-m", "spinehil.hil.realtime", n, *common, "--deadline-ms", str(deadline_ms), *rt[n]]
+            args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []), *rt[n]]
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
-    summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out)}
+    summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),
+                     "run_id": run_id.hex(), "preflight": preflight}
     if mode == "implant":
         summary["implant"] = implant
+    died: dict[str, int] = {}
+    ctx = {"key": key, "run_id": run_id, "endpoint": ep, "rig": rig, "out": out, "inject": inject}
     try:
-        _watch(procs, rig, key, ep, proto, progress, timeout_s, {n: out / f"{n}.log" for n in procs})
+        _watch(procs, ctx, proto, progress, timeout_s, {n: out / f"{n}.log" for n in procs}, died)
     finally:
+        if ctx.get("thread") is not None:      # an injected fault finishes its observation first
+            ctx["thread"].join(timeout=timeout_s)
         _stop(procs)
     summary["wall_s"] = time.time() - t_start
     summary["processes"] = {n: _report(out / f"{n}.log") for n in procs}
+    summary["died"] = died
     summary.update(_summarise(out, key, proto))
+    summary.update(outcome(summary))
     from spinehil.core.files import write_json
     write_json(out / "summary.json", summary)
     return summary
 
 
-def _watch(procs, rig, key, ep, proto, progress: bool, timeout_s: float, procs_logs: dict) -> None:
-    from spinehil.hil.realtime import session
-    codec = Codec(key)
+def outcome(summary: dict) -> dict:
+    """How a run ended: ``outcome`` "done" (the protocol ran to its end, every process alive to
+    the end, the recording whole) or "safe" (the supervisor or the controller went to the safe
+    state, a process died or the recording is missing), with ``reasons``; ``safe_state`` is
+    ``outcome != "done"``. ``spinehil run`` and ``spinehil demo`` exit 1 unless "done"."""
+    reasons = []
+    sup = summary.get("processes", {}).get("supervisor", {})
+    if sup.get("state") != "done":
+        reasons.append(f"supervisor ended {sup.get('state', 'without a report')}"
+                       + (f": {sup['reason']}" if sup.get("reason") else ""))
+    for n, rc in summary.get("died", {}).items():
+        reasons.append(f"process {n} exited during the run (status {rc})")
+    if summary.get("fault_seen"):
+        reasons.append("the controller reported a fault")
+    if not summary.get("recording"):
+        reasons.append(summary.get("error", "no recording"))
+    return {"outcome": "done" if not reasons else "safe", "reasons": reasons, "safe_state": bool(reasons)}
+
+
+def _watch(procs, ctx: dict, proto, progress: bool, timeout_s: float, procs_logs: dict, died: dict) -> None:
+    import threading
+    key, run_id, rig = ctx["key"], ctx["run_id"], ctx["rig"]
+    codec = Codec(key, run_id)
     k = keys(rig)
-    s = session(None, [ep])
+    s = session(None, [ctx["endpoint"]], key=key)
     try:
         st_sub = s.declare_subscriber(k["state"])
         status_sub = s.declare_subscriber(k["status"])
@@ -142,6 +181,8 @@ def _watch(procs, rig, key, ep, proto, progress: bool, timeout_s: float, procs_l
             if time.time() - t0 > timeout_s:
                 raise InputError(f"the run did not finish within {timeout_s:.0f} s")
             dead = [n for n, p in procs.items() if n != "supervisor" and p.poll() is not None]
+            for n in dead:
+                died.setdefault(n, procs[n].returncode)
             if dead and state in ("idle", "armed"):
                 raise InputError(f"process {dead[0]} exited before the run started "
                                  f"(see {procs_logs[dead[0]]})")
@@ -156,6 +197,9 @@ def _watch(procs, rig, key, ep, proto, progress: bool, timeout_s: float, procs_l
                         continue
                     if kind == "state":
                         state, t_p = STATES[int(m["state"][0])], float(m["t_protocol"][0])
+                        if state == "running" and ctx["inject"] is not None and "thread" not in ctx:
+                            ctx["thread"] = threading.Thread(target=ctx["inject"], args=(procs, ctx), daemon=True)
+                            ctx["thread"].start()
                     else:
                         last_status = m
             tty = sys.stderr.isatty()
@@ -247,7 +291,7 @@ def _summarise(out: Path, key: bytes, proto) -> dict:
             "loop_dt_ms_p99": float(np.percentile(dt[1:], 99) * 1e3) if len(dt) > 1 else None,
             "deadline_miss_fraction": float(np.mean(dt[1:] > 2e-3)) if len(dt) > 1 else None,
             "latency_us_p50": float(np.median(lat) * 1e6), "latency_us_p99": float(np.percentile(lat, 99) * 1e6),
-            "safe_state": bool(fault.any()),
+            "fault_seen": bool(fault.any()),
         })
         if proto.mode in ("virtual", "implant") or any(k.endswith("/wrench/target") for k in rec.messages):
             res["target_age_ms_p50"] = float(np.median(age) * 1e3)

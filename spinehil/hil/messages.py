@@ -1,42 +1,57 @@
-"""Versioned binary messages of the HIL processes (docs/interfaces.md is their spec).
+"""Versioned, authenticated binary messages of the HIL processes (docs/interfaces.md is their
+spec; :func:`schema` the machine-readable form, shipped as ``spinehil/hil/schema.json``).
 
 Every payload is little-endian:
 
-    header (32 bytes)  magic "SH" (2s) | version u8 | type u8 | seq u32 |
-                       t_sample f64 [s] | t_send_ns u64 [ns] | body_len u32 | flags u32
+    header (48 bytes)  magic "SH" (2s) | version u8 | type u8 | source u8 | 3 zero bytes |
+                       run id (8 bytes) | seq u32 | flags u32 | t_sample f64 [s] |
+                       t_send_ns u64 [ns] | body_len u32 | 4 zero bytes
     body               type-specific, f64 fields in SI units
     tag (16 bytes)     HMAC-SHA256(run key, header + body), first 16 bytes
 
-``t_sample`` is run time (the rig's sample clock, seconds since the run
-started); ``t_send_ns`` is the sender's wall clock (``time.time_ns()``) when it
-published, for latency and deadline checks. ``seq`` counts per stream from 0.
-``flags`` bit 0 = the sender is in its safe state; bit 1 = the sender is a
-replacement taking over a stream (bumpless handover); other bits are zero.
+``source`` names the publishing process (:data:`SOURCES`); only the processes of
+:data:`PUBLISHERS` may publish on a stream. ``run id`` is fresh for every run (8 random bytes,
+:func:`new_run_id`) and covered by the tag, so that a message of another run fails even under a
+reused key. ``seq`` counts per (stream, source, takeover flag) from 0 and never wraps within a run:
+a receiver accepts only a ``seq`` above the last it accepted of that series (:class:`Inbox`).
+``t_sample`` is run time (the rig's sample clock, seconds since the run started; the supervisor's
+own clock on state, heartbeat and its events); ``t_send_ns`` is the sender's wall clock
+(``time.time_ns()``) when it published, for latency and deadline checks. ``flags`` bit 0 = the
+sender is in its safe state; bit 1 = the sender is a replacement taking over a stream (bumpless
+handover); other bits are zero.
 
-A run key authenticates the processes of one run: a publisher without it
-cannot make a valid tag, and receivers reject its messages (see
-:func:`decode`). One home for the layouts: :data:`LAYOUTS`.
+A run key authenticates the processes of one run: a publisher without it cannot make a valid tag,
+and receivers reject its messages (see :meth:`Codec.decode`). One home for the layouts:
+:data:`LAYOUTS`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import math
+import re
+import secrets
 import struct
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from spinehil.core.errors import InputError
 
 MAGIC = b"SH"
-VERSION = 2               # 2: status gains target_age (docs/interfaces.md)
-HEADER = struct.Struct("<2sBBIdQII")
+VERSION = 3               # 3: run id and source in the header, heartbeat stream (docs/interfaces.md)
+HEADER = struct.Struct("<2sBBB3x8sIIdQI4x")
 TAG_LEN = 16
+RUN_ID_LEN = 8
+NO_RUN = bytes(RUN_ID_LEN)
 FLAG_SAFE = 1
 FLAG_TAKEOVER = 2
+SEQ_MAX = 0xFFFFFFFF
+SCHEMA_FILE = Path(__file__).resolve().parent / "schema.json"
 
 # type id -> (name, list of (field, count, unit)) ; every field is f64
 LAYOUTS: dict[int, tuple[str, list[tuple[str, int, str]]]] = {
@@ -50,21 +65,46 @@ LAYOUTS: dict[int, tuple[str, list[tuple[str, int, str]]]] = {
                    ("Q_target", 6, "N"), ("loop_dt", 1, "s"), ("latency", 1, "s"), ("target_age", 1, "s"),
                    ("fault", 1, "1")]),
     7: ("event", [("code", 1, "1"), ("t_event", 1, "s")]),
+    8: ("heartbeat", [("period", 1, "s")]),
 }
 TYPE_OF = {name: tid for tid, (name, _) in LAYOUTS.items()}
+SOURCES = {"supervisor": 1, "rig": 2, "controller": 3, "model": 4, "recorder": 5, "tool": 6}
+SOURCE_NAME = {v: k for k, v in SOURCES.items()}
+_ANY = tuple(SOURCES)
+PUBLISHERS: dict[str, tuple[str, ...]] = {
+    "sensors": ("rig",), "valves": ("controller",), "pose": ("controller",), "wrench": ("model",),
+    "state": ("supervisor",), "status": ("controller",), "event": _ANY, "heartbeat": _ANY,
+}
 STATES = ("idle", "armed", "running", "hold", "safe", "done")
 MODES = ("virtual", "implant", "wrench")
 EVENT_CODES = {1: "e-stop", 2: "deadline missed", 3: "process dead", 4: "limit", 5: "bad message",
-               6: "clock jump", 7: "takeover", 8: "protocol done"}
+               6: "clock jump", 7: "takeover", 8: "protocol done", 9: "rig hold"}
 
 
 def body_size(tid: int) -> int:
     return 8 * sum(n for _, n, _ in LAYOUTS[tid][1])
 
 
+def new_run_id() -> bytes:
+    """A fresh run id: 8 random bytes (2^64 values, so two runs never share one)."""
+    return secrets.token_bytes(RUN_ID_LEN)
+
+
+def parse_run_id(text: str) -> bytes:
+    """A run id from its 16 hex digits; InputError naming what is wrong otherwise."""
+    try:
+        rid = bytes.fromhex(text.strip())
+    except ValueError:
+        raise InputError(f"run id {text!r}: expected {2 * RUN_ID_LEN} hex digits") from None
+    if len(rid) != RUN_ID_LEN:
+        raise InputError(f"run id {text!r}: expected {2 * RUN_ID_LEN} hex digits, got {2 * len(rid)}")
+    return rid
+
+
 @dataclass
 class Message:
-    """A decoded message: type name, sequence, sample time [s], send time [ns], flags, fields."""
+    """A decoded message: type name, sequence, sample time [s], send time [ns], flags, fields,
+    publishing process, run id, and whether its tag was checked against a run key."""
 
     kind: str
     seq: int
@@ -72,16 +112,28 @@ class Message:
     t_send_ns: int
     flags: int
     fields: dict[str, np.ndarray]
+    source: str = "tool"
+    run_id: bytes = NO_RUN
+    authenticated: bool = True
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.fields[name]
 
 
 class Codec:
-    """Encoder/decoder bound to one run key (bytes; b"" disables authentication)."""
+    """Encoder/decoder bound to one run key (bytes; b"" disables authentication), one run id
+    (8 bytes) and, for encoding, the publishing process ``source`` (a name of :data:`SOURCES`)."""
 
-    def __init__(self, key: bytes = b""):
-        self.key = key
+    def __init__(self, key: bytes = b"", run_id: bytes = NO_RUN, source: str = "tool"):
+        if len(run_id) != RUN_ID_LEN:
+            raise InputError(f"run id must be {RUN_ID_LEN} bytes, got {len(run_id)}")
+        if source not in SOURCES:
+            raise InputError(f"source {source!r}: expected one of {', '.join(SOURCES)}")
+        self.key, self.run_id, self.source = key, bytes(run_id), source
+
+    def for_source(self, source: str) -> "Codec":
+        """The same key and run id, publishing as ``source``."""
+        return Codec(self.key, self.run_id, source)
 
     def _tag(self, data: bytes) -> bytes:
         if not self.key:
@@ -92,6 +144,8 @@ class Codec:
                t_send_ns: int | None = None) -> bytes:
         """Pack a message; ``values`` maps each field of the layout to its numbers (SI)."""
         tid = TYPE_OF[kind]
+        if not 0 <= seq <= SEQ_MAX:
+            raise InputError(f"{kind}: seq {seq} outside 0..{SEQ_MAX} (a stream never wraps within a run)")
         parts = []
         for name, n, _ in LAYOUTS[tid][1]:
             v = np.asarray(values[name], dtype="<f8").ravel()
@@ -99,35 +153,134 @@ class Codec:
                 raise InputError(f"{kind}.{name}: expected {n} numbers, got {v.size}")
             parts.append(v)
         body = np.concatenate(parts).tobytes()
-        head = HEADER.pack(MAGIC, VERSION, tid, seq & 0xFFFFFFFF, float(t_sample),
-                           time.time_ns() if t_send_ns is None else t_send_ns, len(body), flags)
+        head = HEADER.pack(MAGIC, VERSION, tid, SOURCES[self.source], self.run_id, seq, flags, float(t_sample),
+                           time.time_ns() if t_send_ns is None else t_send_ns, len(body))
         return head + body + self._tag(head + body)
 
-    def decode(self, data: bytes) -> Message:
-        """Unpack and check a message; InputError naming what is wrong otherwise."""
+    def decode(self, data: bytes, verify: bool = True) -> Message:
+        """Unpack and check a message; InputError naming what is wrong otherwise.
+
+        Checks, cheapest first: length, magic, version, type, source, body length, run id, tag,
+        finite values. ``verify=False`` (reading a recording without its key) skips the run id
+        and the tag and marks the message unauthenticated."""
         if len(data) < HEADER.size + TAG_LEN:
             raise InputError(f"message too short ({len(data)} bytes)")
-        magic, ver, tid, seq, t_s, t_ns, blen, flags = HEADER.unpack_from(data)
+        magic, ver, tid, src, run_id, seq, flags, t_s, t_ns, blen = HEADER.unpack_from(data)
         if magic != MAGIC:
             raise InputError(f"bad magic {magic!r}")
         if ver != VERSION:
             raise InputError(f"unsupported version {ver} (this is {VERSION})")
         if tid not in LAYOUTS:
             raise InputError(f"unknown message type {tid}")
+        kind = LAYOUTS[tid][0]
+        if src not in SOURCE_NAME:
+            raise InputError(f"{kind}: unknown source {src}")
+        source = SOURCE_NAME[src]
+        if source not in PUBLISHERS[kind]:
+            raise InputError(f"{kind}: published by {source}, which does not publish this stream "
+                             f"({', '.join(PUBLISHERS[kind])} does)")
+        if data[5:8] != b"\0\0\0" or data[44:48] != b"\0\0\0\0" or flags & ~(FLAG_SAFE | FLAG_TAKEOVER):
+            raise InputError(f"{kind}: reserved header bytes or flag bits not zero")
         if blen != body_size(tid) or len(data) != HEADER.size + blen + TAG_LEN:
-            raise InputError(f"{LAYOUTS[tid][0]}: body length {blen} / total {len(data)} bytes, "
+            raise InputError(f"{kind}: body length {blen} / total {len(data)} bytes, "
                              f"expected {body_size(tid)} / {HEADER.size + body_size(tid) + TAG_LEN}")
-        end = HEADER.size + blen
-        if self.key and not hmac.compare_digest(self._tag(data[:end]), data[end:]):
-            raise InputError(f"{LAYOUTS[tid][0]}: bad run token (not a process of this run)")
+        authenticated = bool(self.key) and verify
+        if verify:
+            if run_id != self.run_id:
+                raise InputError(f"{kind}: a message of another run (run id {run_id.hex()}, this run's "
+                                 f"{self.run_id.hex()})")
+            end = HEADER.size + blen
+            if self.key and not hmac.compare_digest(self._tag(data[:end]), data[end:]):
+                raise InputError(f"{kind}: bad run token (not a process of this run)")
         vals = np.frombuffer(data, "<f8", blen // 8, HEADER.size).copy()
         if not np.isfinite(vals).all() or not math.isfinite(t_s):
-            raise InputError(f"{LAYOUTS[tid][0]}: non-finite value in seq {seq}")
+            raise InputError(f"{kind}: non-finite value in seq {seq}")
         fields, i = {}, 0
         for name, n, _ in LAYOUTS[tid][1]:
             fields[name] = vals[i:i + n]
             i += n
-        return Message(LAYOUTS[tid][0], seq, t_s, t_ns, flags, fields)
+        return Message(kind, seq, t_s, t_ns, flags, fields, source, run_id, authenticated)
+
+
+@dataclass
+class Inbox:
+    """One receiver's acceptance of messages: decoded by ``codec``, of the expected stream,
+    with a sequence above the last accepted of its series (stream, source, takeover flag);
+    every message refused is counted with its reason."""
+
+    codec: Codec
+    accepted: int = 0
+    rejected: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+    last_seq: dict[tuple[str, str, bool], int] = field(default_factory=dict)
+
+    last_error: str = ""
+
+    def reject(self, why: str) -> None:
+        """Count a refused message under the kind of its fault (numbers in ``why`` blanked)."""
+        self.rejected += 1
+        self.last_error = why
+        key = re.sub(r"\d+(\.\d+)?(e[-+]?\d+)?", "#", why)[:80]
+        if len(self.reasons) >= 64 and key not in self.reasons:
+            key = "other"
+        self.reasons[key] = self.reasons.get(key, 0) + 1
+
+    def check(self, payload: bytes, kind: str) -> tuple[Message | None, str]:
+        """(the message, "") if ``payload`` is a new, valid message of stream ``kind``, else
+        (None, why); nothing is counted or committed (a runner sorting a backlog)."""
+        try:
+            msg = self.codec.decode(payload)
+        except InputError as exc:
+            return None, str(exc)
+        if msg.kind != kind:
+            return None, f"wrong type {msg.kind} on the {kind} stream"
+        last = self.last_seq.get((kind, msg.source, bool(msg.flags & FLAG_TAKEOVER)), -1)
+        if msg.seq <= last:
+            return None, f"{kind}: seq {msg.seq} not above the last accepted {last} (replayed or out of order)"
+        return msg, ""
+
+    def newest(self, payloads: list[bytes], kind: str) -> tuple[bytes | None, int]:
+        """(the newest payload that :meth:`check` passes, how many valid older ones it
+        supersedes) of a backlog in arrival order; every invalid one is counted as rejected.
+        Nothing is committed: the caller hands the chosen payload to :meth:`take`."""
+        chosen, superseded = None, 0
+        for data in reversed(payloads):
+            msg, why = self.check(data, kind)
+            if msg is None:
+                self.reject(why)
+            elif chosen is None:
+                chosen = data
+            else:
+                superseded += 1
+        return chosen, superseded
+
+    def take(self, payload: bytes, kind: str) -> Message | None:
+        """The message in ``payload`` if it is a new, valid message of stream ``kind``, else None
+        (counted, the reason in :attr:`last_error`)."""
+        try:
+            msg = self.codec.decode(payload)
+        except InputError as exc:
+            self.reject(str(exc))
+            return None
+        if msg.kind != kind:
+            self.reject(f"wrong type {msg.kind} on the {kind} stream")
+            return None
+        series = (kind, msg.source, bool(msg.flags & FLAG_TAKEOVER))
+        last = self.last_seq.get(series, -1)
+        if msg.seq <= last:
+            self.reject(f"{kind}: seq {msg.seq} not above the last accepted {last} (replayed or out of order)")
+            return None
+        self.last_seq[series] = msg.seq
+        self.accepted += 1
+        return msg
+
+
+def plausible(data: bytes, kind: str, run_id: bytes) -> bool:
+    """A cheap first look (no tag check): the size, magic, version, type and run id of a message
+    of stream ``kind`` of run ``run_id``; a runner drops what fails before it wakes a node."""
+    tid = TYPE_OF[kind]
+    return (len(data) == HEADER.size + body_size(tid) + TAG_LEN and data[:2] == MAGIC and data[2] == VERSION
+            and data[3] == tid and data[8:16] == run_id)
 
 
 def keys(rig: str = "sim") -> dict[str, str]:
@@ -136,4 +289,57 @@ def keys(rig: str = "sim") -> dict[str, str]:
     return {"sensors": f"{base}/sensors", "valves": f"{base}/valves", "pose": f"{base}/pose",
             "wrench": f"{base}/wrench/target", "state": f"{base}/supervisor/state",
             "status": f"{base}/controller/status", "event": f"{base}/events",
-            "alive": f"{base}/alive"}
+            "heartbeat": f"{base}/heartbeat", "alive": f"{base}/alive"}
+
+
+_HEADER_FIELDS = [
+    ("magic", "char[2]", 0, None, "b\"SH\""),
+    ("version", "u8", 2, None, f"{VERSION}"),
+    ("type", "u8", 3, None, "message type id (messages)"),
+    ("source", "u8", 4, None, "publishing process (sources)"),
+    ("reserved", "u8[3]", 5, None, "zero"),
+    ("run_id", "u8[8]", 8, None, "the run's id, fresh per run"),
+    ("seq", "u32", 16, "1", "per (stream, source, takeover flag), from 0, +1 per message, never wraps"),
+    ("flags", "u32", 20, None, "bit 0: sender in its safe state; bit 1: takeover; others zero"),
+    ("t_sample", "f64", 24, "s", "run time of the data"),
+    ("t_send_ns", "u64", 32, "ns", "sender's wall clock (Unix time) at publish"),
+    ("body_len", "u32", 40, "byte", "8 x the number of body values"),
+    ("reserved2", "u8[4]", 44, None, "zero"),
+]
+
+
+def layout(tid: int) -> dict:
+    """JSON-able byte layout of message type ``tid`` (offsets from the start of the payload)."""
+    name, fields = LAYOUTS[tid]
+    body, off = [], HEADER.size
+    for fname, n, unit in fields:
+        parts = unit.split(",")
+        body.append({"name": fname, "type": "f64", "count": n, "offset": off, "unit": unit,
+                     "units": parts if len(parts) == n else [unit] * n})
+        off += 8 * n
+    return {"name": name, "type_id": tid, "size": HEADER.size + body_size(tid) + TAG_LEN,
+            "publishers": list(PUBLISHERS[name]), "body": body,
+            "tag_offset": HEADER.size + body_size(tid)}
+
+
+def schema(rig: str = "<rig>") -> dict:
+    """The machine-readable interface (``spinehil/hil/schema.json``): header, tag, every
+    message's layout, publishers and key expression, sources, flags, states, modes, event codes."""
+    return {
+        "title": "spinehil HIL messages", "version": VERSION, "byte_order": "little",
+        "header": {"size": HEADER.size, "struct": HEADER.format,
+                   "fields": [{"name": n, "type": t, "offset": o, **({"unit": u} if u else {}), "doc": d}
+                              for n, t, o, u, d in _HEADER_FIELDS]},
+        "tag": {"size": TAG_LEN, "algorithm": "HMAC-SHA256, first 16 bytes",
+                "covers": "header and body; all zero without a run key"},
+        "messages": {LAYOUTS[tid][0]: {**layout(tid), "key": keys(rig)[LAYOUTS[tid][0]]} for tid in LAYOUTS},
+        "heartbeat_key": keys(rig)["heartbeat"] + "/<process>",
+        "sources": dict(SOURCES), "flags": {"safe": FLAG_SAFE, "takeover": FLAG_TAKEOVER},
+        "states": list(STATES), "modes": list(MODES),
+        "event_codes": {str(k): v for k, v in EVENT_CODES.items()},
+    }
+
+
+if __name__ == "__main__":          # python -m spinehil.hil.messages: rewrite schema.json
+    SCHEMA_FILE.write_text(json.dumps(schema(), indent=1) + "\n")
+    print(SCHEMA_FILE)

@@ -2,9 +2,12 @@
 
 Each node consumes encoded messages (``on_<stream>(payload, now)``) and, when
 its time comes (``tick(now)``), returns the messages it publishes as
-``[(stream, payload)]``. The same objects run in lockstep in one process
-(:mod:`spinehil.hil.lockstep`) and as real-time processes over Zenoh
-(:mod:`spinehil.hil.realtime`). ``now`` is the node's clock [s]: run time in
+``[(stream, payload)]``. Each node class declares its streams: ``inputs`` (the
+streams it consumes, one ``on_<stream>`` each), ``outputs`` (those it publishes)
+and ``wake`` (the inputs it answers at once); :mod:`spinehil.hil.assembly` reads
+them, and the runners wire only what it returns: the same objects run in lockstep
+in one process (:mod:`spinehil.hil.lockstep`) and as real-time processes over
+Zenoh (:mod:`spinehil.hil.realtime`). ``now`` is the node's clock [s]: run time in
 lockstep, wall time since the run's start in real time.
 
 Frames (docs/interfaces.md): the platform carries the lower jig half with C6,
@@ -28,50 +31,39 @@ Plus the platform's own weight in every mode (the legs carry it).
 from __future__ import annotations
 
 import math
-import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from platform_ctrl import kinetostatics as ks
 from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
+from platform_ctrl.signals import Measurement
 from spinehil.core.errors import InputError
 from spinehil.core.spatial import cross, so3_exp, so3_log
-from spinehil.hil.messages import FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Message
+from spinehil.hil import coupling
+from spinehil.hil.messages import EVENT_CODES, FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Inbox
 
-G = 9.81
-# Virtual coupling (ModelNode.target): N/m x3, Nm/rad x3, and its damping ratio
-# against the platform's 5 kg / 0.03 kg m^2. DECISION: measured stable with
-# margin on the simulated rig (docs/hil.md reports the margin).
-COUPLING_STIFFNESS = np.array([20e3, 20e3, 20e3, 20.0, 20.0, 20.0])
-# DECISION (this session): 0.3, on the twist low-passed at DAMPER_CUTOFF_HZ. With no
-# damper the virtual specimen was damped only by the muscles' hysteresis: with the
-# plant's effects off a 1.9 Hz rocking grew from 1 to 7 deg in 10 s; an unfiltered
-# damper at 0.3 settled that but destabilised the loop with the effects on (at 0.7 a
-# 13 Hz oscillation grew in 0.1 s); band-limited it does neither (docs/hil.md).
-# DECISION (2026-12-16): 0.3 of critical for the stiffness the platform meets (the
-# tissues' tangent in series with K_c: coupling_damper), not for K_c alone: where the
-# tissues are nearly free (a ball and socket's lateral bending: 4.5 deg at 0.1 Nm) a
-# damper sized for K_c dominated the motion, which lagged the load by 60 deg at 0.5 Hz
-# and reached 0.1-2 deg of 7.4 deg at its extremes (docs/hil.md).
-COUPLING_DAMPING_RATIO = 0.3
-PLATFORM_INERTIA = np.array([5.0] * 3 + [0.03] * 3)   # [kg, kg m^2] the damper's mass and inertia
-DAMPER_CUTOFF_HZ = 5.0
-NEWTON_STEPS = 1          # at most, per cycle on the coupled virtual C6 (warm-started)
-VIRTUAL_TAU = 0.005       # [s] time constant of the virtual C6 against the coupling
-TANGENT_EVERY = 4         # cycles between refreshes of one tangent column (a full one in 24 ms)
-SHARE_TAU = 0.1           # [s] implant mode: time constant of the implant-share low-pass
-SHARE_AXES = ("all", "forces")
-# implant mode with an articulating implant: damping ratio of the coupling's rotations
-ARTICULATING_DAMPING_RATIO = 0.3
-# ... and the coupling's rotational stiffness [Nm/rad] (the translations have none: the
-# virtual C6 turns about the implant's centre). DECISION (2026-12-16): see ModelNode.
-ARTICULATING_COUPLING_NM_PER_RAD = 40.0
 # Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
 # good sample (15 ms + one cycle), issue 5.
 DEADLINE_S = 0.015
+# The rig's own pressure hold: a proportional loop on its pressure sensors about the leak-balance
+# voltages, 2 V/bar (the gain of the residual analysis's pressure loop, stable on every leg)
+HOLD_GAIN_V_PER_PA = 2.0 / 1e5
+# With a specimen in the slot (the shaft, a spring, an implant) the hold also keeps each leg's
+# force where it was, from the rig's own load cells: it moves the held pressure by -Q error x
+# this rate, a 0.5 s integral loop through the muscle's dQ/dp (Table 4.2: -157 N/bar). With an
+# empty slot (virtual mode) only the pressures are held: their stiffness holds the pose.
+HOLD_FORCE_RATE_PA_PER_NS = 1.0 / (0.5 * 157.2e-5)
+# events that send the supervisor to the safe state: e-stop, deadline missed, process dead, limit,
+# clock jump, rig hold (docs/interfaces.md)
+SAFE_EVENTS = (1, 2, 3, 4, 6, 9)
+# The recorder's heartbeat may pause this long before the supervisor stops the run: it runs
+# niced so that the 1 kHz loop keeps the CPU, its bounded queue holds ~1.2 s of the streams and
+# loses nothing in a shorter pause, and a pause of its own moves nothing on the rig (on this
+# 2-core machine it paused 251 ms under load, docs/hil.md)
+RECORDER_HEARTBEAT_S = 1.0
 CLOCK_JUMP_S = 0.5        # a sensor sample time going back, or forward by more: a clock jump
 # Bumpless handover of the model stream: for HANDOVER_S after a takeover the
 # target moves by at most HANDOVER_STEP per message (1 N, 0.025 Nm).
@@ -93,31 +85,6 @@ class Deadline:
 
     def missed(self, now: float) -> bool:
         return self.last is not None and now - self.last > self.limit
-
-
-@dataclass
-class Counters:
-    accepted: int = 0
-    rejected: int = 0
-    reasons: dict = field(default_factory=dict)
-
-    def reject(self, why: str) -> None:
-        self.rejected += 1
-        key = re.sub(r"\d+(\.\d+)?(e[-+]?\d+)?", "#", why)[:80]      # one bucket per kind of fault
-        self.reasons[key] = self.reasons.get(key, 0) + 1
-
-
-def _decode(codec: Codec, payload: bytes, kind: str, counters: Counters) -> Message | None:
-    try:
-        msg = codec.decode(payload)
-    except InputError as exc:
-        counters.reject(str(exc))
-        return None
-    if msg.kind != kind:
-        counters.reject(f"wrong type {msg.kind} on the {kind} stream")
-        return None
-    counters.accepted += 1
-    return msg
 
 
 @njit(cache=True)
@@ -157,7 +124,8 @@ def wrench_on_tcp(wrench, x: np.ndarray, twist: np.ndarray | None, p_EE0: np.nda
     vector (rad)] from the neutral TCP p_EE0 and TCP twist [m/s, rad/s, K0] (None: static), at
     the TCP in K0 axes [N, Nm]. ``wrench(R_K6_K5, p_K6_K5, twist)`` is the element's wrench on C5
     about K5 (K6 axes), K5 fixed in K0 at (R_0K5, p_0K5); ``load_5`` a load on C5 added to it.
-    The frame changes are compiled (they cost ~40 us per call in numpy, 1.6 calls per cycle)."""
+    The frame changes are compiled: the model node calls this about 1.6 times a cycle
+    (docs/hil.md, Cheaper hot paths)."""
     R, R65, p65, tw = _tcp_to_K5(np.asarray(x, float), _NO_TWIST if twist is None else np.asarray(twist, float),
                                  p_EE0, R_0K5, p_0K5)
     w5 = wrench(R65, p65, None if twist is None else tw)
@@ -173,46 +141,87 @@ class RigNode:
     the latest valve command and publishes the 18 sensors every sample (1 ms).
 
     Its own watchdog: when valve commands stop for ``valve_deadline`` (a dead or
-    stalled controller), the rig holds the muscles' present pressures by the
-    valves' leak balance (holding the last command would let a pressure run
-    away) until commands come again; a real rig driver does the same.
+    stalled controller), or on its e-stop (:meth:`estop`), the rig enters its hold: it
+    holds each muscle at the pressure it had, by the valves' leak balance and a
+    proportional loop on its own pressure sensors (:data:`HOLD_GAIN_V_PER_PA`; the
+    leak balance alone drifts, and holding the last command would let a pressure run
+    away). The hold latches until the run ends: valve commands are ignored, every
+    sensor sample carries the safe flag, and one event (rig hold, or e-stop) tells the
+    supervisor. A real rig driver does the same (docs/interfaces.md).
     """
 
     period = 1e-3
+    inputs = ("valves",)             # streams it consumes (on_<stream>) and produces
+    outputs = ("sensors",)
+    wake = ()                        # valves: applied at the next sample
 
-    def __init__(self, rig, codec: Codec, valve_deadline: float = 0.02):
-        self.rig, self.codec = rig, codec
+    outputs = ("sensors", "event")
+
+    def __init__(self, rig, codec: Codec, valve_deadline: float = DEADLINE_S):
+        self.rig, self.codec = rig, codec.for_source("rig")
         self.u = rig.hold_voltages() if hasattr(rig, "hold_voltages") else rig.u_last.copy()
         self.seq = 0
-        self.counters = Counters()
+        self.event_seq = 0
+        self.inbox = Inbox(codec)
         self.valves = Deadline("valves", valve_deadline)
-        self.stale_ticks = 0
-        self.last_valve_seq = -1
+        self.hold: str | None = None        # why the rig holds (latched), None while commanded
+        self.t_hold: float | None = None
+        self.p_hold: np.ndarray | None = None
+        self.u_hold: np.ndarray | None = None
+        self._estop = False
+        self._lost: str | None = None
+        self.p_last: np.ndarray | None = None
+        self.Q_last: np.ndarray | None = None
+        self.Q_hold: np.ndarray | None = None
+        spec = getattr(rig, "specimen", None)
+        self.hold_force = getattr(spec, "name", "none") != "none"
 
     def on_valves(self, payload: bytes, now: float) -> list:
-        msg = _decode(self.codec, payload, "valves", self.counters)
-        if msg is None:
+        msg = self.inbox.take(payload, "valves")
+        if msg is None or self.hold is not None:
             return []
-        if msg.seq <= self.last_valve_seq and not msg.flags & FLAG_TAKEOVER:
-            self.counters.reject("old valve sequence")
-            return []
-        self.last_valve_seq = msg.seq
         self.u = msg["u"].copy()
         self.valves.seen(now)
-        self.stale_ticks = 0
         return []
 
+    def estop(self) -> None:
+        """The rig's own e-stop (a button on a real rig): hold from the next sample on."""
+        self._estop = True
+
+    def commander_lost(self, why: str) -> None:
+        """The controller is known dead (its liveliness token dropped): hold from the next sample
+        on, without waiting for the valve deadline."""
+        self._lost = self._lost or why
+
+    def _enter_hold(self, now: float, why: str) -> list:
+        self.hold, self.t_hold = why, now
+        self.p_hold = None if self.p_last is None else self.p_last.copy()
+        self.Q_hold = None if self.Q_last is None else self.Q_last.copy()
+        self.u_hold = self.rig.hold_voltages() if hasattr(self.rig, "hold_voltages") else self.u.copy()
+        code = 1 if self._estop else 9
+        out = self.codec.encode("event", self.event_seq, self.rig.time, {"code": [code], "t_event": [self.rig.time]},
+                                flags=FLAG_SAFE)
+        self.event_seq += 1
+        return [("event", out)]
+
     def tick(self, now: float) -> list:
-        if self.valves.missed(now):
-            if self.stale_ticks == 0 and hasattr(self.rig, "hold_voltages"):
-                self.u = self.rig.hold_voltages()      # the driver's own hold: no runaway
-            self.stale_ticks += 1
+        out: list = []
+        if self.hold is None and (self._estop or self._lost or self.valves.missed(now)):
+            out += self._enter_hold(now, "e-stop" if self._estop else self._lost or
+                                    f"no valve command for {self.valves.limit * 1e3:.0f} ms")
+        if self.hold is not None and self.p_hold is not None and self.u_hold is not None:
+            if self.hold_force and self.Q_hold is not None:
+                self.p_hold = self.p_hold - HOLD_FORCE_RATE_PA_PER_NS * (self.Q_hold - self.Q_last) * self.period
+            self.u = np.clip(self.u_hold + HOLD_GAIN_V_PER_PA * (self.p_hold - self.p_last), 0.0, 10.0)
         meas = self.rig.step(self.u)
-        out = self.codec.encode("sensors", self.seq, self.rig.time,
-                                {"Q": meas["Q"], "p": meas["p"], "s": meas["s"],
-                                 "saturated": meas["saturated"].astype(float).ravel()})
+        self.p_last = np.asarray(meas.p, float).copy()
+        self.Q_last = np.asarray(meas.Q, float).copy()
+        out.append(("sensors", self.codec.encode("sensors", self.seq, self.rig.time,
+                                                 {"Q": meas.Q, "p": meas.p, "s": meas.s,
+                                                  "saturated": meas.saturated.astype(float).ravel()},
+                                                 flags=FLAG_SAFE if self.hold is not None else 0)))
         self.seq += 1
-        return [("sensors", out)]
+        return out
 
 
 class ReplayRigNode:
@@ -223,6 +232,9 @@ class ReplayRigNode:
     To take over a running rig's stream (a swap during a run) see :meth:`take_over`."""
 
     period = 1e-3
+    inputs = ("valves",)             # ignored (the loop is open), declared as a rig's
+    outputs = ("sensors",)
+    wake = ()
 
     def __init__(self, path, codec: Codec):
         from spinehil.core.channels import read_csv
@@ -236,8 +248,8 @@ class ReplayRigNode:
         self.Q = np.stack([c[f"Q{i}"] for i in range(1, 7)], 1)
         self.p = np.stack([c[f"p{i}"] for i in range(1, 7)], 1)
         self.s = np.stack([c[f"s{i}"] for i in range(1, 7)], 1)
-        self.codec, self.seq, self.k = codec, 0, 0
-        self.counters = Counters()
+        self.codec, self.seq, self.k = codec.for_source("rig"), 0, 0
+        self.inbox = Inbox(codec)
         self.start_s = self.time = 0.0
         self.clock_s = None
         self.flags = 0
@@ -280,128 +292,45 @@ class ReplayRigNode:
 
 # ------------------------------------------------------------------ model
 
-STEP_LIMIT = np.array([5e-4] * 3 + [1e-2] * 3)     # [m, rad] at most 0.5 mm / 0.6 deg per Newton step
-RESIDUAL_SCALE = np.array([1.0] * 3 + [10.0] * 3)  # residual norm: N and Nm / 0.1 m
-RESIDUAL_TOL = 1e-3                                 # [N] the coupling's balance counts as met
-
-
-@njit(cache=True)
-def _residual_norm(r, scale):
-    """The coupling residual's size [N]: forces and moments / 0.1 m (``scale``, RESIDUAL_SCALE)."""
-    acc = 0.0
-    for i in range(r.shape[0]):
-        acc += (r[i] * scale[i]) ** 2
-    return math.sqrt(acc)
-
-
-@njit(cache=True)
-def _coupling_newton(K_t, K_c, P, r, limit):
-    A = 0.5 * (K_t + K_t.T)
-    for i in range(r.shape[0]):
-        A[i, i] += K_c[i] + P[i]
-    return np.minimum(np.maximum(np.linalg.solve(A, r), -limit), limit)
-
-
-def _coupling_step(K_t: np.ndarray, K_c: np.ndarray, P: np.ndarray, r: np.ndarray,
-                   scale: np.ndarray = RESIDUAL_SCALE, limit: np.ndarray = STEP_LIMIT) -> np.ndarray | None:
-    """One Newton step [m, rad] on the virtual C6's coordinates for the coupling residual
-    r [N, Nm]: (sym(K_t) + K_c + P)^-1 r, clipped to ``limit`` (STEP_LIMIT); None when r
-    is already within RESIDUAL_TOL (compiled: in numpy it cost ~60 us a cycle)."""
-    if _residual_norm(r, scale) < RESIDUAL_TOL:
-        return None
-    return _coupling_newton(K_t, K_c, P, r, limit)
-
-
-def coupling_damper(K_t: np.ndarray, K_c: np.ndarray, m: np.ndarray, zeta: float) -> np.ndarray:
-    """The rendered damper D [Ns/m, Nms/rad; n x n] at damping ratio ``zeta`` for the
-    stiffness the platform meets through the coupling: the tissues' tangent K_t (n x n,
-    its symmetric part, negative directions clipped) in series with the coupling's
-    diagonal K_c, K_s = K_t (K_t + K_c)^-1 K_c, against the diagonal mass/inertia m
-    [kg, kg m^2]: D = 2 zeta M^1/2 sqrt(M^-1/2 K_s M^-1/2) M^1/2, so each mode of the
-    platform on the rendered tissues is damped at zeta, a stiff one (facets engaged)
-    as much as K_c allows and a free one (a joint's neutral zone) hardly at all.
-    DECISION (2026-12-16), where the thesis renders no tissue dynamics."""
-    sm = np.sqrt(m)
-    lam, V = np.linalg.eigh(0.5 * (K_t + K_t.T) / np.outer(sm, sm))   # mass-normalised
-    Kt = (V * np.maximum(lam, 0.0)) @ V.T                              # its stiff directions
-    kc = np.diag(K_c / m)
-    Ks = Kt @ np.linalg.solve(Kt + kc, kc)                             # Kt + kc: positive definite
-    lam, V = np.linalg.eigh(0.5 * (Ks + Ks.T))
-    return 2 * zeta * sm[:, None] * ((V * np.sqrt(np.maximum(lam, 0.0))) @ V.T) * sm[None, :]
-
-
 class ModelNode:
-    """The C5-C6 model as a node: measured TCP pose and twist -> target wrench of the legs.
+    """The C5-C6 model as a node: measured TCP pose and twist -> target wrench of the legs,
+    through the virtual coupling (:func:`spinehil.hil.coupling.step`, which holds the
+    algorithm; this node decodes the pose, keeps the coupling's state and encodes the answer).
 
     ``tissues``: a :class:`vertebra_model.model.Segment` (the whole segment for the
     virtual mode, one without its disc for the implant mode) or anything with its
     ``wrench(R_K6_K5, p_K6_K5, twist)``. ``share_axes`` (implant mode): how the
-    implant's share is taken over (see :meth:`target`): ``all`` six axes (a
-    low-pass of the tissues' wrench at the measured pose), or ``forces`` for an
-    articulating implant (ball and socket) that transmits forces through its
-    centre ``share_centre`` [m, K6] and no moment beyond its friction: the virtual
-    C6 then turns about that centre and the implant takes the forces at once.
+    implant's share is taken over: ``all`` six axes (a low-pass of the tissues' wrench
+    at the measured pose), or ``forces`` for an articulating implant (ball and socket)
+    that transmits forces through its centre ``share_centre`` [m, K6] and no moment
+    beyond its friction: the virtual C6 then turns about that centre and the implant
+    takes the forces at once (:func:`spinehil.hil.coupling.params`). ``stiffness``: the
+    coupling's K_c [N/m x3, Nm/rad x3] (default :data:`spinehil.hil.coupling.COUPLING_STIFFNESS`).
     """
 
+    inputs = ("pose", "state")       # streams it consumes (on_<stream>) and produces
+    outputs = ("wrench",)
+    wake = ("pose",)                 # answered at once
+
     def __init__(self, tissues, geometry, codec: Codec, mode: str = "virtual", name: str = "cylinder",
-                 T_0K5: tuple[np.ndarray, np.ndarray] | None = None, coupling=None,
+                 T_0K5: tuple[np.ndarray, np.ndarray] | None = None, stiffness=None,
                  share_axes: str = "all", share_centre=None):
         if mode not in ("virtual", "implant"):
             raise InputError(f"model node: mode {mode!r} needs no model (virtual or implant)")
-        self.tissues, self.g, self.codec, self.mode, self.name = tissues, geometry, codec, mode, name
+        self.tissues, self.g, self.mode, self.name = tissues, geometry, mode, name
+        self.codec = codec.for_source("model")
         self.seq = 0
-        self.counters = Counters()
+        self.inbox = Inbox(codec)
         self.load = np.zeros(6)        # protocol load on C5 (segment frame)
         self.takeover = False
         if T_0K5 is None:
             T_0K5 = reference_K5(geometry)
         self.R_0K5, self.p_0K5 = T_0K5
-        k_c = COUPLING_STIFFNESS if coupling is None else np.asarray(coupling, float)
-        self.K_c = k_c.copy()
-        self.m_q = PLATFORM_INERTIA.copy()   # the platform's mass and inertia on the coordinates q
-        self.zeta = COUPLING_DAMPING_RATIO
-        self.D_q = None                # the rendered damper on q (coupling_damper)
-        self._D_stale = True
-        self.q = None                  # the virtual C6's coordinates (see _x_v)
-        self.twist_f = np.zeros(6)     # the twist, low-passed at DAMPER_CUTOFF_HZ (the damper's input)
-        self.dt_nominal = 1e-3         # [s] the pose period
-        self.t_prev = None             # sample time of the last pose answered [s]
-        self.t_share = None            # ... and of the last update of the implant share
-        self.K_t = None                # -dg/dq, the coupling's tangent
-        self.k_col = 0
-        self.n_cycle = 0
-        self.W_v = np.zeros(6)
-        self._W_at = None              # (q, load, centre_f) at which W_v was evaluated
-        self.share = np.zeros(6)       # implant mode: what the implant carries (N, Nm at the TCP, K0)
-        self.share_tau = SHARE_TAU
-        self.centre_f = None           # articulating implant: its centre [m, K0], low-passed
-        self._centre_span = 0.0        # [s] since centre_f was last moved
-        if share_axes not in SHARE_AXES:
-            raise InputError(f"model node: share_axes {share_axes!r}: expected one of {', '.join(SHARE_AXES)}")
-        if share_axes == "forces" and share_centre is None:
-            raise InputError("model node: share_axes 'forces' needs the implant's centre (share_centre, K6, m)")
-        self.share_centre = None if share_centre is None else np.asarray(share_centre, float)
-        if self.share_centre is not None:
-            # DECISION: a ball and socket has no rotational stiffness of its own and little
-            # damping, so the platform's rotation about the ball is held by the rendered
-            # tissues alone: with the 3 ms hose delay it oscillated (~5 Hz) until a limit
-            # tripped. The rendered damper (coupling_damper, 0.3 of critical; on the
-            # rotations only: the ball holds the translations) cures that.
-            # DECISION (2026-12-16): the coupling's rotations 2x stiffer than in virtual
-            # mode (ARTICULATING_COUPLING_NM_PER_RAD): the platform's rotation sees the
-            # tissues in series with it, and the muscles' hysteresis acts through that
-            # series stiffness (implant_ball_socket's flexion in lockstep, every effect
-            # on: 3.77 / 3.49 / 3.10 / 2.78 deg at 40 / 60 / 90 / 120 Nm/rad against 2.48
-            # deg). 40, not stiffer: over Zenoh (the target 2-5 ms old, some poses
-            # unanswered) 90 Nm/rad tripped in 2 runs of 3, 40 in none of 3; in lockstep
-            # with the target held 3 ms and 30 % of the poses dropped, 60 trips, 40 runs.
-            if coupling is None:
-                self.K_c[3:] = ARTICULATING_COUPLING_NM_PER_RAD
-            self.m_q = PLATFORM_INERTIA[3:].copy()
-            self.zeta = ARTICULATING_DAMPING_RATIO
+        self.coupling = coupling.params(mode, geometry.p_EE0, share_axes, share_centre, stiffness)
+        self.coupling_state = coupling.State()
 
     def on_state(self, payload: bytes, now: float) -> list:
-        msg = _decode(self.codec, payload, "state", self.counters)
+        msg = self.inbox.take(payload, "state")
         if msg is not None:
             self.load = msg["load"].copy()
         return []
@@ -411,180 +340,22 @@ class ModelNode:
         x = [dp (m), rotation vector (rad)] from neutral, at the TCP in K0 axes."""
         return wrench_on_tcp(self.tissues.wrench, x, twist, self.g.p_EE0, self.R_0K5, self.p_0K5, self.load)
 
-    def _x_v(self, q: np.ndarray) -> np.ndarray:
-        """The virtual C6's TCP displacement x_v [m, rad] for its coordinates q: x_v itself, or
-        (articulating implant) the rotation vector [rad, K0] of a virtual C6 turned about the
-        implant's centre, at ``centre_f`` [m, K0]: where it is measured, low-passed (SHARE_TAU,
-        moved every TANGENT_EVERY cycles with the tangent, so W(x_v) can be reused between).
-        DECISION: low-passed, not as measured: the virtual translation as measured renders the
-        facets' stiffness straight against the stiff ball (10 kN/mm), and the target rang at
-        ~170 Hz (the 3 ms hose delay) with the legs off their targets by 18 N, 0.7 Nm."""
-        if self.share_centre is None:
-            return q
-        R_v = so3_exp(np.ascontiguousarray(q))
-        return np.concatenate([self.centre_f - R_v @ self.share_centre - self.g.p_EE0, q])
-
-    def _generalized(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(W(x_v), g): the wrench on the platform at x_v [N, Nm at the TCP, K0] and its
-        generalized force on q: W itself, or its moment about the implant's centre [Nm]."""
-        W = self.wrench_on_platform(self._x_v(q))
-        return W, self._g_of(q, W)
-
-    def _g_of(self, q: np.ndarray, W: np.ndarray) -> np.ndarray:
-        """The generalized force on q of the wrench W at x_v(q) (see :meth:`_generalized`)."""
-        if self.share_centre is None:
-            return W
-        R_v = so3_exp(np.ascontiguousarray(q))
-        return W[3:] - cross(R_v @ self.share_centre, W[:3])
-
-    def _tangent_column(self, j: int) -> None:
-        """Column j of K_t = -dg/dq at the virtual C6 (central differences)."""
-        h = 2e-6 if (len(self.q) == 6 and j < 3) else 2e-5
-        d = np.zeros(len(self.q))
-        d[j] = h
-        self.K_t[:, j] = -(self._generalized(self.q + d)[1] - self._generalized(self.q - d)[1]) / (2 * h)
-        self._D_stale = True
-
     def target(self, pose: np.ndarray, twist: np.ndarray, t_sample: float | None = None) -> np.ndarray:
-        """The legs' target wrench at the TCP, K0 axes [N, Nm] through the virtual coupling.
-
-        ``t_sample`` [s]: the pose's sample time. The virtual C6, the damper's filter
-        and the share low-pass advance by the time since the last pose answered
-        (``dt_nominal`` at least, 20 ms at most), so that a model that skips poses
-        (behind, over Zenoh) keeps its dynamics in time rather than in steps.
-
-        The segment is far stiffer (up to ~800 N/mm) than a pneumatic force loop
-        can render against a 5 kg platform, so the tissues act through a virtual
-        coupling (Colgate's: a spring K_c between the measured TCP and
-        a quasi-static virtual C6 x_v): W(x_v) + K_c (x - x_v) = 0, one Newton step
-        per cycle with the tangent of W refreshed one column every 4 cycles, and the
-        legs exert W(x_v) - D twist_f: a damper on the twist low-passed at 5 Hz
-        (unfiltered, through the lagging force loop, it destabilised the loop), at 0.3
-        of critical for the stiffness the platform meets, the tissues' tangent in
-        series with K_c, against its mass and inertia (:func:`coupling_damper`). At
-        rest x = x_v and the twist is zero, so static poses and loads are the
-        segment's exactly; the coupling only softens the dynamics.
-
-        Implant mode: the coupling also holds the implant's share (see below). For an
-        articulating implant (``share_axes`` ``forces``) the virtual C6 is not free in
-        six axes: it turns about the implant's centre, which stays where it is
-        measured (the implant holds it), and the coupling acts on the rotation only:
-        g(q) + K_c,rot (theta - q) = 0 with g the moment of W(x_v) about the centre.
-        """
-        R, p = ks.pose_matrix(pose)
-        x = np.concatenate([p - self.g.p_EE0, so3_log(np.ascontiguousarray(R))])
-        art = self.share_centre is not None
-        x_q = x[3:] if art else x                  # the measured pose in the coordinates q
-        K_c = self.K_c[3:] if art else self.K_c
-        dt = self.dt_nominal
-        if t_sample is not None and self.t_prev is not None:
-            dt = min(max(t_sample - self.t_prev, self.dt_nominal), 0.02)
-        if t_sample is not None:
-            self.t_prev = t_sample
-        self._centre_span += dt
-        if self.q is None:
-            if art:
-                self.centre_f = p + R @ self.share_centre
-            self.q = x_q.copy()
-            self.K_t = np.zeros((len(x_q), len(x_q)))
-            for j in range(len(x_q)):
-                self._tangent_column(j)
-        else:                                   # refresh one column every TANGENT_EVERY cycles
-            self.n_cycle += 1
-            if self.n_cycle % TANGENT_EVERY == 0:
-                if art:                         # the centre, low-passed, moves with the tangent
-                    a_c = min(1.0, self._centre_span / self.share_tau)
-                    self.centre_f = self.centre_f + a_c * (p + R @ self.share_centre - self.centre_f)
-                    self._centre_span = 0.0
-                self._tangent_column(self.k_col)
-                self.k_col = (self.k_col + 1) % len(x_q)
-        # proximal (implicit-Euler) term: the virtual C6 moves against a viscosity
-        # K_c * VIRTUAL_TAU, so x_v cannot jump from cycle to cycle when a stiff
-        # contact (the facets) engages; at rest it vanishes
-        P = K_c * VIRTUAL_TAU / dt
-        q_prev = self.q.copy()
-        share = np.zeros(3) if art else self.share
-
-        def resid(q):
-            W, g = self._generalized(q)
-            return W, g + K_c * (x_q - q) + share - P * (q - q_prev)
-
-        if (self._W_at is not None and self._W_at[0] is self.q and self._W_at[2] is self.centre_f
-                and np.array_equal(self._W_at[1], self.load)):
-            # W(x_v) is known from the last accepted step (same x_v, same load, same
-            # centre): one wrench evaluation (~66 us) fewer per cycle
-            W = self.W_v
-            r = self._g_of(self.q, W) + K_c * (x_q - self.q) + share - P * (self.q - q_prev)
-        else:
-            W, r = resid(self.q)
-        scale, limit = (RESIDUAL_SCALE[3:], STEP_LIMIT[3:]) if art else (RESIDUAL_SCALE, STEP_LIMIT)
-        refreshed = False
-        it = 0
-        while it < NEWTON_STEPS:
-            it += 1
-            step = _coupling_step(self.K_t, K_c, P, r, scale, limit)
-            if step is None:
-                break
-            improved = False
-            for _ in range(3):                           # backtrack if the residual grows
-                W_n, r_n = resid(self.q + step)
-                if _residual_norm(r_n, scale) < _residual_norm(r, scale):
-                    improved = True
-                    break
-                step = 0.5 * step
-            if improved:
-                self.q, W, r = self.q + step, W_n, r_n
-            elif not refreshed:
-                # a stale tangent (a contact engaged since): refresh it whole, try again
-                for j in range(len(x_q)):
-                    self._tangent_column(j)
-                refreshed = True
-                it -= 1
-            else:
-                # no descent even with a fresh tangent (a kink of the contact law):
-                # creep by the last, smallest step rather than freeze the virtual C6
-                self.q, W, r = self.q + step, W_n, r_n
-                break
-        if self.mode == "implant" and not art and self.n_cycle % TANGENT_EVERY == TANGENT_EVERY // 2:
-            # The implant, physically in the slot, carries part of the load; at rest the
-            # coupling spring would carry it instead (x_v != x: the tissues evaluated
-            # at the wrong pose, 3.7 deg against 2.3 deg). So the coupling also holds
-            # S, a low-pass (SHARE_TAU) of minus the tissues' wrench at the MEASURED
-            # pose: at rest W(x_v) + K_c (x - x_v) = W(x) has x_v = x, and the legs
-            # exert the tissues' wrench at the measured pose, exactly; above 1/SHARE_TAU
-            # the tissues still act through the soft coupling. Evaluated every
-            # TANGENT_EVERY cycles (one more wrench each time). An articulating implant
-            # needs no share: the virtual C6 turns about its centre (above), so the
-            # implant takes every force the legs exert at once, and no moment.
-            span = TANGENT_EVERY * self.dt_nominal
-            if t_sample is not None and self.t_share is not None:
-                span = min(max(t_sample - self.t_share, span), 0.1)
-            self.t_share = t_sample
-            a = min(1.0, span / self.share_tau)
-            S = -self.wrench_on_platform(x)
-            self.share += a * (S - self.share)
-        self.W_v = W
-        self._W_at = (self.q, self.load.copy(), self.centre_f)
-        a = dt / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + dt)
-        self.twist_f = self.twist_f + a * (np.asarray(twist, float) - self.twist_f)
-        if self._D_stale:
-            self.D_q = coupling_damper(self.K_t, K_c, self.m_q, self.zeta)
-            self._D_stale = False
-        out = self.W_v.copy()
-        if art:
-            out[3:] -= self.D_q @ self.twist_f[3:]
-        else:
-            out -= self.D_q @ self.twist_f
-        return out
+        """The legs' target wrench at the TCP, K0 axes [N, Nm] for the measured TCP pose [m, rad]
+        and twist [m/s, rad/s] (K0) sampled at ``t_sample`` [s]: one cycle of the virtual
+        coupling (:func:`spinehil.hil.coupling.step`); the node keeps its new state."""
+        self.coupling_state, w = coupling.step(self.coupling, self.coupling_state, pose, twist, t_sample,
+                                               self.wrench_on_platform, self.load)
+        return w
 
     def on_pose(self, payload: bytes, now: float) -> list:
-        msg = _decode(self.codec, payload, "pose", self.counters)
+        msg = self.inbox.take(payload, "pose")
         if msg is None:
             return []
         try:
             w = self.target(msg["pose"], msg["twist"], msg.t_sample)
         except Exception as exc:          # a pose the model cannot evaluate: say so, send nothing
-            self.counters.reject(f"model failed: {exc}")
+            self.inbox.reject(f"model failed: {exc}")
             return []
         flags = FLAG_TAKEOVER if self.takeover else 0
         out = self.codec.encode("wrench", self.seq, msg.t_sample, {"wrench": w, "pose_seq": [msg.seq]},
@@ -611,28 +382,34 @@ class ControllerNode:
     Enforces, whatever the model sends: the Table 3.6 wrench box and the
     protocol's specimen limits (wrench and motion), and through its
     :class:`~platform_ctrl.control.Guard` the leg forces, pressures, strokes and
-    sensor health. Deadlines: sensors and target wrench 15 ms (the wrench in virtual
-    and implant modes, whose target must also answer a pose no older than that),
-    supervisor state 250 ms (it comes at 100 Hz). Any violation latches the guard's
-    safe hold (within one sample) and is reported in the status stream.
+    sensor health. Deadlines: sensors, target wrench and supervisor state 15 ms (the wrench in
+    virtual and implant modes, whose target must also answer a pose no older than that; the
+    state comes at 500 Hz). The rig's safe flag on its sensors trips it too. Any violation
+    latches the guard's safe hold (within one sample) and is reported in the status stream.
     """
 
     period = 1e-3
+    inputs = ("sensors", "wrench", "state")   # streams it consumes (on_<stream>) and produces
+    outputs = ("pose", "valves", "status")
+    wake = ("sensors",)              # controlled at once; the target waits for the next sample
 
     def __init__(self, geometry, models, codec: Codec, controller: str = "improved",
                  limits: dict | None = None, deadlines: dict | None = None, expect_noise: bool = True,
                  wrench_box: np.ndarray | None = None):
-        self.g, self.codec = geometry, codec
+        self.g, self.codec = geometry, codec.for_source("controller")
         self.guard = Guard(models, Limits(), expect_noise=expect_noise)
         ctrl = ImprovedController(models) if controller == "improved" else ThesisController(models, dt=1e-3)
         self.pfc = PlatformForceControl(geometry, ctrl, self.guard)
         self.ctrl = ctrl
-        d = {"sensors": DEADLINE_S, "wrench": DEADLINE_S, "state": 0.250, **(deadlines or {})}
+        d = {"sensors": DEADLINE_S, "wrench": DEADLINE_S, "state": DEADLINE_S, **(deadlines or {})}
         self.deadlines = {k: Deadline(k, v) for k, v in d.items()}
         # the protocol's specimen limits: {axis: SI value} (Fx..Mz, x..phiz)
         self.limits = limits.declared() if hasattr(limits, "declared") else dict(limits or {})
-        self.box = geometry.thesis_table_3_6 if wrench_box is None else wrench_box
-        self.counters = Counters()
+        if wrench_box is None:
+            from platform_ctrl.capability import wrench_capability_table
+            wrench_box = wrench_capability_table()
+        self.box = wrench_box
+        self.inbox = Inbox(codec)
         self.meas = None
         self.target = np.zeros(6)
         self.target_good = np.zeros(6)
@@ -648,8 +425,6 @@ class ControllerNode:
         self.last_control = None
         self.latency = 0.0
         self.t_target_sample = None    # sample time of the pose the target answers
-        self.sensor_seq = -1
-        self.wrench_seq = -1
         self.fresh = False
         self.u_last = np.full(len(models), 5.0)
         self.took_over = False
@@ -659,24 +434,22 @@ class ControllerNode:
 
     # -- inputs
     def on_sensors(self, payload: bytes, now: float) -> list:
-        msg = _decode(self.codec, payload, "sensors", self.counters)
+        msg = self.inbox.take(payload, "sensors")
         if msg is None:
             return []
         if self.rig_took_over and not msg.flags & FLAG_TAKEOVER:
-            self.counters.reject("sensors from the rig process that was replaced")
-            return []
-        if msg.seq <= self.sensor_seq and not msg.flags & FLAG_TAKEOVER:
-            self.counters.reject("old sensor sequence")
+            self.inbox.reject("sensors from the rig process that was replaced")
             return []
         if msg.flags & FLAG_TAKEOVER and not self.rig_took_over:
             self.rig_took_over = True
             self.blend_until = now + HANDOVER_S       # a new rig process: blend the target to it
+        if msg.flags & FLAG_SAFE:
+            self._trip(now, "the rig is in its safe hold (safe flag on its sensors)")
         if self.t_sample and (msg.t_sample < self.t_sample or msg.t_sample - self.t_sample > CLOCK_JUMP_S):
             self._trip(now, f"sensor clock jumped from {self.t_sample:.3f} s to {msg.t_sample:.3f} s")
-        self.sensor_seq = msg.seq
         self.deadlines["sensors"].seen(now)
         sat = msg["saturated"].reshape(6, 3) > 0.5
-        self.meas = {"Q": msg["Q"], "p": msg["p"], "s": msg["s"], "saturated": sat}
+        self.meas = Measurement(Q=msg["Q"], p=msg["p"], s=msg["s"], saturated=sat, t=msg.t_sample)
         R_prev = self.pfc.R
         R, p = self.pfc.pose(now, self.meas)
         new = ks.pose_vector(R, p)
@@ -702,32 +475,22 @@ class ControllerNode:
     def on_wrench(self, payload: bytes, now: float) -> list:
         """A target wrench from the model: the target of the next control step.
 
-        DECISION: pipelined. The controller does not wait for the model's answer to
-        the pose it has just published; it controls each sensor sample at once with
-        the newest target (the answer to the previous pose, ``target_age`` ~1 ms in
-        the status). Over Zenoh a round trip to the model costs ~0.3 ms of transport
-        plus the model's ~0.2 ms: waiting put 0.9 ms (p50) between pose and valve
-        command and stalled the force loops whenever the model was late; one sample
-        of delay on the virtual tissues is small beside the 3 ms hose delay and the
-        95 Hz valves. A model that stops answering is caught by the wrench deadline."""
-        try:
-            msg = self.codec.decode(payload)
-        except InputError as exc:
-            self.counters.reject(str(exc))
-            if "non-finite" in str(exc) and "wrench" in str(exc):
-                self._trip(now, f"model sent a non-finite target wrench ({exc})")
+        Pipelined: the controller does not wait for the model's answer to the pose it
+        has just published; it controls each sensor sample at once with the newest
+        target (the answer to the previous pose, ``target_age`` ~1 ms in the status),
+        because a round trip to the model over Zenoh would delay every valve command
+        and stall the force loops whenever the model is late, while one sample of
+        delay on the virtual tissues is small beside the hose delay and the valves'
+        bandwidth (docs/hil.md, pipelined control). A model that stops answering is
+        caught by the wrench deadline."""
+        msg = self.inbox.take(payload, "wrench")
+        if msg is None:
+            if self.inbox.last_error.startswith("wrench: non-finite"):    # authenticated: the run's model
+                self._trip(now, f"model sent a non-finite target wrench ({self.inbox.last_error})")
             return []
-        if msg.kind != "wrench":
-            self.counters.reject(f"wrong type {msg.kind} on the wrench stream")
-            return []
-        self.counters.accepted += 1
         if self.took_over and not msg.flags & FLAG_TAKEOVER:
-            self.counters.reject("wrench from the model process that was replaced")
+            self.inbox.reject("wrench from the model process that was replaced")
             return []
-        if msg.seq <= self.wrench_seq and not msg.flags & FLAG_TAKEOVER:
-            self.counters.reject("old wrench sequence")
-            return []
-        self.wrench_seq = msg.seq
         self.deadlines["wrench"].seen(now)
         new = msg["wrench"].copy()
         if msg.flags & FLAG_TAKEOVER and not self.took_over:
@@ -740,7 +503,7 @@ class ControllerNode:
         return []
 
     def on_state(self, payload: bytes, now: float) -> list:
-        msg = _decode(self.codec, payload, "state", self.counters)
+        msg = self.inbox.take(payload, "state")
         if msg is None:
             return []
         self.deadlines["state"].seen(now)
@@ -762,7 +525,7 @@ class ControllerNode:
             if name == "wrench" and self.mode == "wrench":
                 continue
             if d.missed(now) and not live:
-                self.counters.reject(f"{name} deadline missed before the start")
+                self.inbox.reject(f"{name} deadline missed before the start")
                 d.seen(now)
             elif d.missed(now):
                 self._trip(now, f"{name} stream missed its {d.limit * 1e3:.0f} ms deadline "
@@ -774,7 +537,7 @@ class ControllerNode:
                 and dw.last is not None and now - dw.last < 0.5 * age_limit):
             # the model answers, but about poses long gone (starved, or a queue
             # somewhere): the rendered tissues lag the platform by that much, which
-            # the coupling does not survive (a run with a 33 ms lag ran away). A model
+            # the coupling does not survive (docs/hil.md, --rt). A model
             # that has gone silent is left to the deadline above, which says so (the
             # age of its last answer crosses the limit ~1 ms before its deadline does)
             self._trip(now, f"target wrench answers a pose {1e3 * (self.t_sample - self.t_target_sample):.1f} ms "
@@ -801,10 +564,9 @@ class ControllerNode:
                                 f"limit {math.degrees(m):.2f} deg")
 
     def weight_wrench(self) -> np.ndarray:
-        """What the legs add to carry the platform's own weight (at the TCP, K0 axes)."""
-        r = self.pfc.R @ (self.g.com_P - np.array([0.0, 0.0, self.g.h_EE]))
-        W = self.g.mass * G
-        return np.array([0.0, 0.0, W, r[1] * W, -r[0] * W, 0.0])     # F = (0, 0, W), M = r x F
+        """What the legs add to carry the platform's own weight (at the TCP, K0 axes) at the
+        measured orientation (:meth:`~platform_ctrl.geometry.PlatformGeometry.weight_wrench`)."""
+        return self.g.weight_wrench(self.pfc.R)
 
     def control(self, now: float, check: bool = True) -> list:
         """One control step on the latest sample: valves and status messages. The guard
@@ -836,7 +598,7 @@ class ControllerNode:
         self.latency = (time.time_ns() - self.t_pose_ns) * 1e-9
         dt = 0.0 if self.last_control is None else now - self.last_control
         self.last_control = now
-        measured = self.pfc.tcp_wrench(self.meas["Q"]) - w_weight
+        measured = self.pfc.tcp_wrench(self.meas.Q) - w_weight
         out.append(("status", self.codec.encode(
             "status", self.seq["status"], self.t_sample,
             {"target": w, "measured": measured, "Q_target": Q_T, "loop_dt": [dt], "latency": [self.latency],
@@ -866,10 +628,14 @@ class SupervisorNode:
     or a dead process -> safe (latched).
     """
 
-    period = 1e-2          # 100 Hz: the protocol load is slow; the 1 kHz loop is rig-controller-model
+    period = 2e-3          # 500 Hz: the controller and rig hold within their deadline when it stops
+    inputs = ("status", "event", "heartbeat")   # streams it consumes (on_<stream>) and produces
+    outputs = ("state",)
+    wake = ()                        # the status waits for the next tick
 
-    def __init__(self, protocol, codec: Codec, mode: str | None = None, status_deadline: float = 0.05):
-        self.p, self.codec = protocol, codec
+    def __init__(self, protocol, codec: Codec, mode: str | None = None, status_deadline: float = 0.05,
+                 heartbeat_deadline: float = DEADLINE_S):
+        self.p, self.codec = protocol, codec.for_source("supervisor")
         self.mode = mode or protocol.mode
         if self.mode not in MODES:
             raise InputError(f"mode {self.mode!r}: expected one of {', '.join(MODES)}")
@@ -877,8 +643,10 @@ class SupervisorNode:
         self.t_protocol = 0.0
         self.last_now = None
         self.seq = 0
-        self.counters = Counters()
+        self.inbox = Inbox(codec)
         self.status = Deadline("status", status_deadline)
+        self.heartbeat_deadline = heartbeat_deadline
+        self.heartbeats: dict[str, float] = {}     # process (source) -> when its last heartbeat came
         self.reason: str | None = None
         self.events: list[tuple[float, str]] = []
 
@@ -902,12 +670,32 @@ class SupervisorNode:
             self.events.append((now, why))
 
     def on_status(self, payload: bytes, now: float) -> list:
-        msg = _decode(self.codec, payload, "status", self.counters)
+        msg = self.inbox.take(payload, "status")
         if msg is None:
             return []
         self.status.seen(now)
         if msg["fault"][0] > 0.5 and self.state not in ("safe", "done"):
             self.safe(now, "the controller reports its safe state")
+        return []
+
+    def on_event(self, payload: bytes, now: float) -> list:
+        """An event from any process of the run: an e-stop, a rig hold, a dead process, a
+        limit, a missed deadline or a clock jump -> safe; the others are logged."""
+        msg = self.inbox.take(payload, "event")
+        if msg is None:
+            return []
+        code = int(msg["code"][0])
+        name = EVENT_CODES.get(code, f"event {code}")
+        self.events.append((now, f"{name} from {msg.source}"))
+        if code in SAFE_EVENTS and self.state not in ("safe", "done"):
+            self.safe(now, f"{name} from the {msg.source}")
+        return []
+
+    def on_heartbeat(self, payload: bytes, now: float) -> list:
+        """A process's heartbeat: it is alive and its loop runs (see :meth:`tick`)."""
+        msg = self.inbox.take(payload, "heartbeat")
+        if msg is not None and msg.source != "supervisor":      # its own: a stall it cannot see
+            self.heartbeats[msg.source] = now
         return []
 
     def load(self) -> np.ndarray:
@@ -923,6 +711,13 @@ class SupervisorNode:
         self.last_now = now
         if self.state in ("running", "hold") and self.status.missed(now):
             self.safe(now, f"controller status missed its {self.status.limit * 1e3:.0f} ms deadline")
+        if self.state in ("running", "hold"):
+            for who, t in self.heartbeats.items():
+                limit = max(self.heartbeat_deadline, RECORDER_HEARTBEAT_S) if who == "recorder" \
+                    else self.heartbeat_deadline
+                if now - t > limit:
+                    self.safe(now, f"process {who} stalled (no heartbeat for {1e3 * (now - t):.0f} ms)")
+                    break
         load = self.load() if self.state != "safe" else np.zeros(6)
         out = self.codec.encode("state", self.seq, now, {"state": [STATES.index(self.state)],
                                                          "mode": [MODES.index(self.mode)],

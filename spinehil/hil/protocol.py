@@ -23,11 +23,16 @@ jumps.
 
 Frames: ``segment`` = load on C5 at the K5 origin in K6 axes, signs as thesis
 Table 2.1 (+Fx anterior shear, +Fz tension, +My flexion); ``tcp`` = platform
-wrench at the TCP in K0 axes (thesis ch. 5). The platform capability check
-(thesis Table 3.6, read from ``platform_ctrl/params/hexaspine_2010.toml``) is
-applied to the components as written in either frame; for ``segment``
-protocols that assumes K6 axes parallel to K0 and K5 near the TCP, so the
-controller must still check the transformed wrench.
+wrench at the TCP in K0 axes (thesis ch. 5).
+
+Checks before anything moves (docs/protocols.md, "Validation"): every load against the declared
+specimen limits, which default from the mode where the file leaves an axis out
+(:func:`default_limits`); the leg wrench every load needs against the platform's computed wrench
+capability (:mod:`platform_ctrl.capability`, this project's signs; a ``segment`` load moved to the
+TCP, with either sign, plus the platform's weight); cycle frequency, load rates and the duration
+against :data:`MAX_FREQUENCY_HZ`, :data:`MAX_FORCE_RATE_N_PER_S`, :data:`MAX_MOMENT_RATE_NM_PER_S`
+and :data:`MAX_DURATION_S`. What the specimen does under the loads (its motion against the motion
+limits and the legs' stroke) is :mod:`spinehil.hil.preflight`'s, since it needs the model.
 """
 
 from __future__ import annotations
@@ -75,6 +80,18 @@ METRICS = {
     "steady_state_error": "|actual - target| at the end of each hold or step",
 }
 DEFAULT_UNLOAD_S = 2.0
+# Bounds on every protocol (docs/protocols.md, "Validation"). A cycle faster than 2 Hz is beyond
+# what the pneumatic force loop renders (it settles a step in ~0.12 s); a ramp or a cycle may move
+# a force at 500 N/s and a moment at 20 Nm/s at most (10x the fastest shipped protocol); a run
+# lasts 4 h at most (its recording then takes ~15 GB).
+MAX_FREQUENCY_HZ = 2.0
+MAX_FORCE_RATE_N_PER_S = 500.0
+MAX_MOMENT_RATE_NM_PER_S = 20.0
+MAX_DURATION_S = 4 * 3600.0
+# Default specimen limits where a protocol does not declare an axis: 1.5 x the platform's design
+# ranges of thesis Table 3.1 (the C5-C6 loads and motions the platform was built for).
+DEFAULT_LIMIT_FACTOR = 1.5
+IMPLANT_FORCE_FACTOR = 3.0
 PT1_SETTLE = 5.0            # a PT1 step must last >= 5 time constants (99.3 % of the step)
 _TOL = 1e-9
 
@@ -98,6 +115,7 @@ class Limits:
 
     wrench: np.ndarray
     motion: np.ndarray
+    defaulted: tuple[str, ...] = ()      # axes the file left out, set by :func:`default_limits`
 
     def declared(self) -> dict[str, float]:
         """{axis: SI limit} of the declared axes only."""
@@ -146,6 +164,8 @@ class _Piece:
     phase: str
     axes: tuple[str, ...]                        # axes the piece moves (principal axes)
     source: str                                  # for error messages
+    jump: bool = False                           # a step: the value jumps at t0 (no rate bound)
+    frequency: float | None = None               # a cycle's frequency [Hz]
 
     @property
     def v1(self) -> np.ndarray:
@@ -255,14 +275,15 @@ def _pt1_piece(t0, dur, v0, v1, T, phase, source) -> _Piece:
     def value(tau):
         g = (1.0 - np.exp(-np.maximum(tau, 0.0) / T))[:, None]
         return v0 + g * (v1 - v0)
-    return _Piece(t0, t0 + dur, v0, value, np.minimum(v0, v1), np.maximum(v0, v1), phase, axes, source)
+    return _Piece(t0, t0 + dur, v0, value, np.minimum(v0, v1), np.maximum(v0, v1), phase, axes, source,
+                  jump=True)
 
 
 def _step_piece(t0, dur, v0, v1, phase, source) -> _Piece:
     v1 = v1.copy()
     axes = tuple(a for a, x, y in zip(AXES, v0, v1) if x != y)
     return _Piece(t0, t0 + dur, v1, lambda tau: np.tile(v1, (len(tau), 1)),
-                  np.minimum(v0, v1), np.maximum(v0, v1), phase, axes, source)
+                  np.minimum(v0, v1), np.maximum(v0, v1), phase, axes, source, jump=True)
 
 
 def _cycle_piece(t0, dur, v0, wave, freq, waves, phase, source) -> _Piece:
@@ -281,7 +302,8 @@ def _cycle_piece(t0, dur, v0, wave, freq, waves, phase, source) -> _Piece:
         A, off, _, _ = waves[i]
         lo[i] = v0[i] + off - abs(A)
         hi[i] = v0[i] + off + abs(A)
-    return _Piece(t0, t0 + dur, v0, value, lo, hi, phase, tuple(AXES[i] for i in idx), source)
+    return _Piece(t0, t0 + dur, v0, value, lo, hi, phase, tuple(AXES[i] for i in idx), source,
+                  frequency=freq * max(waves[i][3] for i in idx))
 
 
 # ------------------------------------------------------------------ field readers
@@ -387,11 +409,53 @@ def _display_factor(unit: str) -> float:
 
 # ------------------------------------------------------------------ loading
 
-@functools.lru_cache(maxsize=1)
 def platform_capability() -> np.ndarray:
-    """(6, 2) min, max end-effector wrench [N, Nm] of thesis Table 3.6 (platform parameter file)."""
+    """(6, 2) guaranteed min, max leg wrench at the TCP [N, Nm] over the target workspace, K0 axes,
+    +Fz up (:func:`platform_ctrl.capability.wrench_capability_table`, the computed Table 3.6)."""
+    from platform_ctrl.capability import wrench_capability_table
+    return wrench_capability_table().copy()
+
+
+@functools.lru_cache(maxsize=1)
+def _platform():
     from platform_ctrl.geometry import load_platform
-    return np.array(load_platform().thesis_table_3_6, dtype=float)
+    return load_platform()
+
+
+def default_limits(frame: str, mode: str = "virtual") -> tuple[np.ndarray, np.ndarray]:
+    """Default specimen limits (wrench [N, Nm], motion [m, rad]) of a protocol in ``frame`` and
+    ``mode``: :data:`DEFAULT_LIMIT_FACTOR` x thesis Table 3.1's load and motion ranges. In implant
+    mode the target also carries the rendered tissues' tension and facet forces that the implant
+    reacts (a 1.8 Nm flexion hold on 49 N asks the legs for 113 N in Fz with the ball and socket),
+    so its force limits are :data:`IMPLANT_FORCE_FACTOR` x Table 3.1's. A ``tcp`` protocol's wrench limits are
+    the platform's guaranteed capability (the smaller side of each axis)."""
+    g = _platform()
+    motion = DEFAULT_LIMIT_FACTOR * np.asarray(g.target_pose, float)
+    if frame == "segment":
+        wrench = DEFAULT_LIMIT_FACTOR * np.asarray(g.target_wrench, float)
+        if mode == "implant":
+            wrench[:3] = IMPLANT_FORCE_FACTOR * np.asarray(g.target_wrench[:3], float)
+    else:
+        cap = platform_capability()
+        wrench = np.minimum(-cap[:, 0], cap[:, 1])
+    return wrench, motion
+
+
+def _segment_to_legs(w: np.ndarray) -> np.ndarray:
+    """(n, 6) loads on C5 at K5 (segment frame) -> the leg wrench at the TCP [N, Nm, K0] that
+    carries them and the platform's weight at the neutral pose (K6 parallel to K0, K5 at its
+    thesis place relative to the TCP)."""
+    from vertebra_model.parameters import load_params
+    g = _platform()
+    r = load_params().r_K6_K5                                  # K5 from the TCP (K6 origin) [m]
+    W = np.asarray(w, float)
+    M_tcp = W[:, 3:] + np.cross(np.broadcast_to(r, W[:, :3].shape), W[:, :3])
+    out = np.concatenate([W[:, :3], M_tcp], axis=1)
+    weight = g.mass * 9.80665
+    arm = g.com_P - np.array([0.0, 0.0, g.h_EE])
+    out[:, 2] += weight
+    out[:, 3:] += np.cross(arm, [0.0, 0.0, weight])
+    return out
 
 
 def available_protocols() -> list[str]:
@@ -471,7 +535,8 @@ def _build(tree: dict, where: str, cap: np.ndarray, path: Path | None) -> Protoc
                 r.fail("top level 'metrics'", f"unknown metric {x!r}" + suggest(x, METRICS)
                        + f"; known: {', '.join(METRICS)}")
         metrics = list(m)
-    limits = _read_limits(r, r.table(tree, names["limits"], "top level") if "limits" in names else {})
+    limits = _read_limits(r, r.table(tree, names["limits"], "top level") if "limits" in names else {},
+                          frame, mode)
     specimen = _read_specimen(r, r.table(tree, names["specimen"], "top level")) if "specimen" in names else None
     if mode == "wrench" and specimen is None:
         r.fail("top level", "mode 'wrench' needs a [specimen] table for the simulated rig")
@@ -507,7 +572,8 @@ def _build(tree: dict, where: str, cap: np.ndarray, path: Path | None) -> Protoc
         moved = {a for p in pieces[first:] for a in p.axes}
         for p in pieces[first:]:
             p.axes = tuple(a for a in AXES if a in moved)
-    unload = DEFAULT_UNLOAD_S
+    bounds = np.array([MAX_FORCE_RATE_N_PER_S] * 3 + [MAX_MOMENT_RATE_NM_PER_S] * 3)
+    unload = max(DEFAULT_UNLOAD_S, float(np.max(np.abs(v) / bounds)))   # within the rate bounds
     if "unload" in names:
         label = "[unload]"
         tbl = r.table(tree, names["unload"], label)
@@ -515,25 +581,26 @@ def _build(tree: dict, where: str, cap: np.ndarray, path: Path | None) -> Protoc
         unload = r.positive(tbl, un["ramp"], "time", label)
     if np.any(v != 0.0):
         pieces.append(_ramp_piece(t, unload, v, np.zeros(6), "unload", "[unload]"))
-    _check_loads(r, pieces, limits, cap)
+    _check_loads(r, pieces, limits, cap, frame)
+    _check_rates(r, pieces)
     return Protocol(name=name, mode=mode, frame=frame, description=description, limits=limits,
                     specimen=specimen, metrics=metrics, preload=preload, capability=cap.copy(),
                     path=path, _pieces=pieces)
 
 
-def _read_limits(r: _Reader, tbl: Any) -> Limits:
+def _read_limits(r: _Reader, tbl: Any, frame: str, mode: str) -> Limits:
+    """The declared limits, every axis left out taking its :func:`default_limits` value."""
     label = "[limits]"
     if not isinstance(tbl, dict):
         r.fail(label, f"must be a table, got {tbl!r}")
     names = r.check_keys(tbl, AXES + MOTION_AXES, label)
-    w = np.full(6, np.inf)
-    m = np.full(6, np.inf)
+    w, m = default_limits(frame, mode)
     for a, key in names.items():
         if a in AXIS_DIM:
             w[AXES.index(a)] = r.positive(tbl, key, AXIS_DIM[a], label)
         else:
             m[MOTION_AXES.index(a)] = r.positive(tbl, key, MOTION_DIM[a], label)
-    return Limits(w, m)
+    return Limits(w, m, tuple(a for a in AXES + MOTION_AXES if a not in names))
 
 
 def _read_specimen(r: _Reader, tbl: Any) -> Specimen:
@@ -668,18 +735,57 @@ def _read_segment(r: _Reader, seg: dict, label: str, t: float, v: np.ndarray,
     return t, v
 
 
-def _check_loads(r: _Reader, pieces: list[_Piece], limits: Limits, cap: np.ndarray) -> None:
+def _samples(p: _Piece, n: int = 64) -> np.ndarray:
+    """(n + 1, 6) values of a piece over its span, its ends included."""
+    return p.value(np.linspace(0.0, p.t1 - p.t0, n + 1))
+
+
+def _check_loads(r: _Reader, pieces: list[_Piece], limits: Limits, cap: np.ndarray, frame: str) -> None:
     for p in pieces:
         for i, a in enumerate(AXES):
             u = AXIS_UNIT[a]
             lo, hi = p.lo[i], p.hi[i]
             peak = hi if abs(hi) >= abs(lo) else lo
             if abs(peak) > limits.wrench[i] * (1 + _TOL) + _TOL:
+                which = (f"the default limit {limits.wrench[i]:.6g} {u} (no [limits] '{a} [{u}]' declared; "
+                         f"docs/protocols.md)" if a in limits.defaulted else
+                         f"the declared limit [limits] '{a} [{u}]' = {limits.wrench[i]:.6g} {u}")
+                raise ParameterError(f"{r.where}: {p.source}: {a} reaches {peak:.6g} {u}, beyond {which}")
+    for p in pieces:
+        w = _samples(p)
+        legs = np.concatenate([_segment_to_legs(w), _segment_to_legs(-w)]) if frame == "segment" else w
+        for i, a in enumerate(AXES):
+            u = AXIS_UNIT[a]
+            k = int(np.argmax(np.maximum(cap[i, 0] - legs[:, i], legs[:, i] - cap[i, 1])))
+            if not cap[i, 0] - _TOL <= legs[k, i] <= cap[i, 1] + _TOL:
+                what = "the leg wrench for this load" + (" (moved to the TCP, either sign, with the "
+                                                         "platform's weight)" if frame == "segment" else "")
                 raise ParameterError(
-                    f"{r.where}: {p.source}: {a} reaches {peak:.6g} {u}, beyond the declared "
-                    f"limit [limits] '{a} [{u}]' = {limits.wrench[i]:.6g} {u}")
-            if lo < cap[i, 0] - _TOL or hi > cap[i, 1] + _TOL:
-                raise ParameterError(
-                    f"{r.where}: {p.source}: {a} reaches {peak:.6g} {u}, beyond the platform's "
-                    f"wrench capability {cap[i, 0]:.6g}..{cap[i, 1]:.6g} {u} (thesis Table 3.6, "
-                    f"platform_ctrl/params/hexaspine_2010.toml [thesis_table_3_6])")
+                    f"{r.where}: {p.source}: {a} of {what} reaches {legs[k, i]:.6g} {u}, beyond the "
+                    f"platform's guaranteed wrench {cap[i, 0]:.6g}..{cap[i, 1]:.6g} {u} over its "
+                    f"workspace (platform_ctrl/params/wrench_capability.toml)")
+
+
+def _check_rates(r: _Reader, pieces: list[_Piece]) -> None:
+    """Cycle frequency, ramp and cycle load rates, duration within the module's bounds."""
+    if pieces and pieces[-1].t1 > MAX_DURATION_S:
+        raise ParameterError(f"{r.where}: the protocol lasts {pieces[-1].t1:.6g} s, beyond the "
+                             f"{MAX_DURATION_S:.6g} s ({MAX_DURATION_S / 3600:g} h) a run may last")
+    for p in pieces:
+        if p.t1 <= p.t0:
+            continue
+        freq = getattr(p, "frequency", None)
+        if freq is not None and freq > MAX_FREQUENCY_HZ * (1 + _TOL):
+            raise ParameterError(f"{r.where}: {p.source}: the cycle runs at {freq:.6g} Hz, beyond the "
+                                 f"{MAX_FREQUENCY_HZ:g} Hz the force loop renders")
+        if p.jump:
+            continue
+        n = max(64, int(math.ceil((p.t1 - p.t0) * 200.0)))
+        tau = np.linspace(0.0, p.t1 - p.t0, n + 1)
+        rate = np.abs(np.diff(p.value(tau), axis=0)) / np.diff(tau)[:, None]
+        for i, a in enumerate(AXES):
+            bound = MAX_FORCE_RATE_N_PER_S if AXIS_DIM[a] == "force" else MAX_MOMENT_RATE_NM_PER_S
+            if rate[:, i].max() > bound * (1 + 1e-6):
+                raise ParameterError(f"{r.where}: {p.source}: {a} changes at {rate[:, i].max():.6g} "
+                                     f"{AXIS_UNIT[a]}/s, beyond the {bound:g} {AXIS_UNIT[a]}/s a ramp or "
+                                     f"cycle may move it (use a step for a jump)")

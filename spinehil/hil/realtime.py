@@ -1,17 +1,20 @@
 """The HIL nodes as real-time processes over Eclipse Zenoh (issue 5).
 
-Each process runs one node (:mod:`spinehil.hil.nodes`) in a 1 kHz loop with
-absolute-time scheduling (sleep to the next period; no busy-wait), polls its
-subscriptions and publishes what the node returns. The streams a node must
-answer at once wake its loop (zenoh's callback queues the payload and sets an
-event: the controller's sensors, the model's poses); the others wait in zenoh
-ring buffers until the next wake or tick (see :class:`Loop`). ``--rt-priority``
-puts the loop thread under SCHED_FIFO once the node has started. Peer mode: by default the supervisor
-listens on tcp/127.0.0.1:7447 and every other process connects to it;
-multicast scouting is off (a lab sets ``--connect``/``--listen`` endpoints or
-a router, docs/interfaces.md). Each process declares a liveliness token
-``spinehil/<rig>/alive/<node>``; the supervisor watches them (a dead process)
-and every consumer checks its streams' deadlines (a stalled one).
+Each process runs one node, the part :func:`spinehil.hil.assembly.build` makes for it
+(``only=NODE``), in a 1 kHz loop with absolute-time scheduling (sleep to the next
+period; no busy-wait): it subscribes to the streams the part declares as inputs,
+publishes on its outputs what the node returns, and polls its subscriptions. The
+streams a node must answer at once (the part's ``wake``) wake its loop (zenoh's
+callback queues the payload and sets an event: the controller's sensors, the
+model's poses); the others wait in zenoh ring buffers until the next wake or tick
+(see :class:`Loop`). ``--rt-priority`` puts the loop thread under SCHED_FIFO once
+the node has started. Transport (:mod:`spinehil.hil.transport`): peer mode, by
+default the supervisor listens on tcp/127.0.0.1:7447 and every other process
+connects to it; multicast scouting is off (a lab sets ``--connect``/``--listen``
+endpoints or a router, docs/interfaces.md). Each process declares a liveliness
+token ``spinehil/<rig>/alive/<name>`` (the part's name: rig, controller,
+supervisor, model, recorder); the supervisor watches them (a dead process) and
+every consumer checks its streams' deadlines (a stalled one).
 
 Run one by hand: ``python -m spinehil.hil.realtime NODE --rig sim --key-file KEY
 [--protocol P] [--connect tcp/HOST:PORT] [--listen tcp/HOST:PORT] [--zenoh-mode client]``;
@@ -30,105 +33,77 @@ import signal
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from spinehil.hil.messages import Codec, keys
+from spinehil.hil.messages import FLAG_TAKEOVER, Codec, keys, new_run_id, parse_run_id
+from spinehil.hil.transport import DEFAULT_PORT, read_key, route, session
 
-DEFAULT_PORT = 7447
+if TYPE_CHECKING:                 # the nodes load lazily: a router process runs none
+    from spinehil.hil.assembly import Part
+
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
 TAKEOVER_LEAD_S = 0.005   # [s] a taking-over rig's clock ahead of the live one (clock jump limit: 0.5 s)
-RING = 64           # samples a non-waking stream keeps (the newest is used)
-
-
-ZENOH_MODES = ("peer", "client", "router")
-
-
-def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer"):
-    """A Zenoh configuration, multicast scouting off: ``mode`` peer (the default: every
-    process meshes with the ones it connects to), client (through a router: it connects,
-    listens on nothing) or router (a :func:`route` process; docs/interfaces.md)."""
-    import zenoh
-    from spinehil.core.errors import InputError
-    if mode not in ZENOH_MODES:
-        raise InputError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
-    if mode == "client" and not connect:
-        raise InputError("zenoh mode client: give the router's endpoint (--connect tcp/HOST:PORT)")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen and mode != "client":
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    return conf
-
-
-def session(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer"):
-    """A Zenoh session (:func:`zenoh_config`); a peer given no endpoint to listen on listens on
-    a free loopback port."""
-    import zenoh
-    if mode == "peer" and not listen:
-        listen = ["tcp/127.0.0.1:0"]
-    return zenoh.open(zenoh_config(listen, connect, mode))
-
-
-def route(listen: list[str], connect: list[str] | None = None) -> int:
-    """A Zenoh router in this process until SIGTERM/SIGINT: the hub that client-mode processes
-    on other hosts connect to (``python -m spinehil.hil.realtime router --listen tcp/0.0.0.0:7447``);
-    ``connect``: other routers (one per site). It routes every key; it runs no node."""
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    with session(listen, connect, "router") as s:
-        print(json.dumps({"router": str(s.zid()), "listen": listen, "connect": connect or []}), flush=True)
-        stop.wait()
-    return 0
-
-
-def read_key(path: str | None) -> bytes:
-    if not path:
-        return b""
-    with open(path, "rb") as f:
-        return f.read().strip()
+QUEUE = 4096        # payloads a stream may queue between two polls (beyond: dropped, counted)
+HEARTBEAT_S = 0.002  # [s] every process's heartbeat period
 
 
 class Loop:
-    """Subscriptions, publishers and the timed loop of one node process.
+    """Subscriptions, publishers and the timed loop of one node process: the streams its
+    :class:`~spinehil.hil.assembly.Part` declares, its liveliness token and its heartbeat.
 
-    ``inputs`` maps a stream to its handler; the streams in ``wake`` wake the loop
-    as soon as a sample arrives (zenoh's callback queues it and sets an event: the
-    controller's sensors, the model's poses). The others wait in a zenoh ring
-    buffer (no Python in the network thread, no wake-up) and are drained at the
-    next wake or tick: the valves at the rig's next sample, the target at the
-    controller's next control step, the status at the supervisor's 100 Hz tick.
-    On this 2-core machine each wake-up costs a few per cent of a core at 1 kHz.
+    Every input stream lands in a bounded queue filled by zenoh's callback, after a cheap
+    first look (:func:`~spinehil.hil.messages.plausible`: size, magic, version, type, run id;
+    what fails is dropped and counted, and wakes nothing). The streams in ``part.wake`` also
+    wake the loop (the controller's sensors, the model's poses); the others are drained at the
+    next wake or tick. Draining hands the node the newest *valid* message of each stream (tag
+    and sequence checked, :meth:`~spinehil.hil.messages.Inbox.check`): a flood of forged or
+    replayed payloads cannot push a genuine one out, and every payload is counted as used,
+    superseded (valid but older), rejected (with its reason, in the node's inbox) or dropped
+    (queue full). Every :data:`HEARTBEAT_S` the loop publishes the process's heartbeat on
+    ``spinehil/<rig>/heartbeat/<name>``: the supervisor tells a stalled process by it.
     """
 
-    def __init__(self, sess, rig: str, name: str, inputs: dict, outputs: list[str],
-                 wake: tuple[str, ...] = ()):
-        import zenoh
+    def __init__(self, sess, rig: str, part: Part, run_id: bytes, takeover: bool = False):
+        from spinehil.hil.messages import plausible
+        inputs, wake = part.inputs, part.wake
         self.s, self.k = sess, keys(rig)
+        self.part = part
         self.event = threading.Event()
-        self.inbox = {st: collections.deque() for st in inputs if st in wake}
+        self.boxes = {st: collections.deque() for st in inputs}
+        self.dropped = {st: 0 for st in inputs}          # queue full
+        self.garbage = {st: 0 for st in inputs}          # failed the first look
 
         def listener(st):
-            box = self.inbox[st]
+            box, wakes = self.boxes[st], st in wake
 
-            def on_sample(sample):            # zenoh's thread: queue it and wake the loop
-                box.append(bytes(sample.payload))
-                self.event.set()
+            def on_sample(sample):            # zenoh's thread: look, queue, wake
+                data = bytes(sample.payload)
+                if not plausible(data, st, run_id):
+                    self.garbage[st] += 1
+                    return
+                if len(box) >= QUEUE:
+                    self.dropped[st] += 1
+                    return
+                box.append(data)
+                if wakes:
+                    self.event.set()
             return on_sample
-        self.subs = {st: sess.declare_subscriber(self.k[st], listener(st)) for st in inputs if st in wake}
-        self.rings = {st: sess.declare_subscriber(self.k[st], zenoh.handlers.RingChannel(RING))
-                      for st in inputs if st not in wake}
+        self.subs = {st: sess.declare_subscriber(self._sub_key(st), listener(st)) for st in inputs}
         self.handlers = inputs
-        import zenoh
+        self.inbox = getattr(part.node, "inbox", None)
         # block rather than drop under congestion (a dropped sample is a recording
         # gap), and send at once rather than batch (latency)
+        import zenoh
         self.pubs = {st: sess.declare_publisher(self.k[st], congestion_control=zenoh.CongestionControl.BLOCK,
-                                                express=True) for st in outputs}
-        self.token = sess.liveliness().declare_token(f"{self.k['alive']}/{name}")
+                                                express=True) for st in part.outputs}
+        self.heart = sess.declare_publisher(f"{self.k['heartbeat']}/{part.name}", express=True)
+        self.heart_codec = getattr(part.node, "codec", None)
+        self.heart_flags = FLAG_TAKEOVER if takeover else 0
+        self.heart_seq = 0
+        self.t_heart = 0.0             # when the next heartbeat is due [s, loop clock]
+        self.token = sess.liveliness().declare_token(f"{self.k['alive']}/{part.name}")
         self.t0 = time.perf_counter()
         self.stop = False
         self.overruns = 0
@@ -136,6 +111,9 @@ class Loop:
         self.superseded = 0
         self.max_gap = 0.0
         self.t_prev = None
+
+    def _sub_key(self, stream: str) -> str:
+        return f"{self.k['heartbeat']}/*" if stream == "heartbeat" else self.k[stream]
 
     def now(self) -> float:
         return time.perf_counter() - self.t0
@@ -146,27 +124,39 @@ class Loop:
             if pub is not None:
                 pub.put(payload)
 
+    def heartbeat(self, t: float) -> None:
+        """Publish the heartbeat when it is due, every HEARTBEAT_S on average (a late one does not
+        push the next back), at most one per call."""
+        if self.heart_codec is None or t < self.t_heart:
+            return
+        self.t_heart = max(self.t_heart + HEARTBEAT_S, t - HEARTBEAT_S)
+        self.heart.put(self.heart_codec.encode("heartbeat", self.heart_seq, t, {"period": [HEARTBEAT_S]},
+                                               flags=self.heart_flags))
+        self.heart_seq += 1
+
     def poll(self) -> None:
-        """Drain every subscription and hand the node only the newest message of each
-        stream: a node that fell behind catches up instead of working off a backlog
-        (the skipped ones are counted)."""
+        """Drain every queue; hand the node the newest valid message of each stream (a node
+        that fell behind catches up instead of working off a backlog)."""
         self.event.clear()
-        for st, ring in self.rings.items():
-            last = None
-            while (sample := ring.try_recv()) is not None:
-                if last is not None:
-                    self.superseded += 1
-                last = sample
-            if last is not None:
-                self.publish(self.handlers[st](bytes(last.payload), self.now()))
-        for st, box in self.inbox.items():
-            last = None
+        for st, box in self.boxes.items():
+            if not box:
+                continue
+            batch = []
             while box:
-                if last is not None:
-                    self.superseded += 1
-                last = box.popleft()
-            if last is not None:
-                self.publish(self.handlers[st](last, self.now()))
+                batch.append(box.popleft())
+            if self.inbox is None:
+                self.superseded += len(batch) - 1
+                self.publish(self.handlers[st](batch[-1], self.now()))
+                continue
+            chosen, older = self.inbox.newest(batch, st)
+            self.superseded += older
+            if chosen is not None:
+                self.publish(self.handlers[st](chosen, self.now()))
+
+    def counts(self) -> dict:
+        """What came in: dropped by the first look or a full queue, per stream."""
+        return {"garbage": {k: v for k, v in self.garbage.items() if v},
+                "dropped": {k: v for k, v in self.dropped.items() if v}}
 
     def run(self, tick, period: float, duration: float | None = None, on_tick=None) -> None:
         # no cyclic garbage collection during the run: a full collection stalls a
@@ -178,6 +168,7 @@ class Loop:
         while not self.stop:
             self.poll()
             t = self.now()
+            self.heartbeat(t)
             if t >= nxt:
                 if self.t_prev is not None:
                     self.max_gap = max(self.max_gap, t - self.t_prev)
@@ -211,11 +202,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="the node to run, or a zenoh router for client-mode processes")
     ap.add_argument("--rig", default="sim", help="rig name in the key expressions")
     ap.add_argument("--key-file", help="run token file (HMAC key); absent: no authentication")
+    ap.add_argument("--run-id", help="the run's id, 16 hex digits, the same for every process of the run "
+                                     "(supervisor: default a fresh one, printed; the others: default the "
+                                     "id of the supervisor's first fresh state message, docs/interfaces.md)")
+    ap.add_argument("--models", help="controller: folder of identified actuator models (spinehil identify "
+                                     "--out DIR; default the shipped ones)")
     ap.add_argument("--connect", action="append", help="zenoh endpoint(s) to connect to")
     ap.add_argument("--listen", action="append", help="zenoh endpoint(s) to listen on")
     ap.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
                     help="peer (default) or client: through a router given by --connect (docs/interfaces.md)")
-    ap.add_argument("--protocol", help="supervisor: protocol name or file")
+    ap.add_argument("--protocol", help="supervisor: the run's protocol; controller: the protocol whose "
+                                       "specimen limits it enforces; rig: the protocol whose specimen it carries")
     ap.add_argument("--mode", choices=["virtual", "implant", "wrench"], help="supervisor/model mode")
     ap.add_argument("--facets", default="cylinder", choices=["cylinder", "hyperellipsoid"])
     ap.add_argument("--replay", help="rig: replay this channel CSV instead of simulating")
@@ -228,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start-delay", type=float, default=0.5,
                     help="supervisor: seconds after every expected process is alive before the start")
     ap.add_argument("--expect", default="", help="supervisor: comma list of processes to wait for")
+    ap.add_argument("--linger", type=float, default=0.5,
+                    help="supervisor: seconds it keeps running (publishing its state) after done or safe")
     ap.add_argument("--takeover", action="store_true",
                     help="model: take over a running model stream; rig with --replay: take over a running "
                          "rig's sensor stream, replaying from the recording's point at the live sample clock")
@@ -235,19 +234,62 @@ def main(argv: list[str] | None = None) -> int:
                     help="SCHED_FIFO priority 1-99 for this process's loop thread once it has started "
                          "(Linux, needs CAP_SYS_NICE); 0: the normal scheduler")
     ap.add_argument("--deadline-ms", type=float, default=15.0,
-                    help="controller: deadline of the 1 kHz sensor and wrench streams [ms]")
+                    help="the stream deadline [ms]: the controller's sensors, wrench and state, the rig's "
+                         "valves, the supervisor's heartbeats (and status, twice it)")
     a = ap.parse_args(argv)
+    key = read_key(a.key_file)
     if a.node == "router":
-        return route(a.listen or [f"tcp/127.0.0.1:{DEFAULT_PORT}"], a.connect)
-    codec = Codec(read_key(a.key_file))
+        return route(a.listen or [f"tcp/127.0.0.1:{DEFAULT_PORT}"], a.connect, key)
     client = a.zenoh_mode == "client"
     connect = a.connect or ([] if a.node == "supervisor" and not client else [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
     listen = a.listen or ([f"tcp/127.0.0.1:{DEFAULT_PORT}"] if a.node == "supervisor" and not client else None)
-    sess = session(listen, connect, a.zenoh_mode)
+    sess = session(listen, connect, a.zenoh_mode, key)
     try:
-        return _run(a, sess, codec)
+        if a.run_id:
+            run_id = parse_run_id(a.run_id)
+        elif a.node == "supervisor":
+            run_id = new_run_id()
+        else:
+            run_id = adopt_run_id(sess, a.rig, key)
+        print(f"run id {run_id.hex()}", flush=True)
+        return _run(a, sess, key, run_id)
     finally:
         sess.close()
+
+
+ADOPT_WINDOW_S = 1.0     # [s] a supervisor state message this fresh (its send time) may give the run id
+
+
+def adopt_run_id(sess, rig: str, key: bytes, timeout_s: float = 120.0) -> bytes:
+    """The run id of the run's supervisor: that of the first state message whose tag is right
+    under the key, published by the supervisor and sent within :data:`ADOPT_WINDOW_S` of this
+    host's clock (so a state message of an older run, replayed, is not taken). Hosts' clocks
+    must agree to well within that (NTP)."""
+    import zenoh
+    from spinehil.core.errors import InputError
+    from spinehil.hil.messages import HEADER
+    sub = sess.declare_subscriber(keys(rig)["state"], zenoh.handlers.FifoChannel(256))
+    t_end = time.time() + timeout_s
+    try:
+        while time.time() < t_end:
+            r = sub.try_recv()
+            if r is None:
+                time.sleep(0.001)
+                continue
+            data = bytes(r.payload)
+            if len(data) < HEADER.size:
+                continue
+            run_id = data[8:16]
+            try:
+                msg = Codec(key, run_id).decode(data)
+            except InputError:
+                continue
+            if msg.source == "supervisor" and abs(msg.t_send_ns - time.time_ns()) < ADOPT_WINDOW_S * 1e9:
+                return run_id
+        raise InputError(f"no fresh supervisor state message of rig {rig!r} within {timeout_s:.0f} s to take "
+                         "the run id from (start the supervisor first, or give --run-id)")
+    finally:
+        sub.undeclare()
 
 
 def _taking_over(node, sess, rig: str, codec: Codec, timeout_s: float = 5.0):
@@ -292,25 +334,24 @@ def _taking_over(node, sess, rig: str, codec: Codec, timeout_s: float = 5.0):
     return first
 
 
-def _warm_up_controller(g, codec: Codec, models) -> None:
-    """Run a throwaway controller on a throwaway rig for a few samples (numba caches,
-    first-call costs) so that the real one meets its deadlines from the first sample."""
+def _warm_up_controller(ctrl, g, codec: Codec) -> None:
+    """Run a throwaway controller (``ctrl``, built as the real one) on a throwaway rig for a
+    few samples (numba caches, first-call costs) so that the real one meets its deadlines
+    from the first sample."""
     from platform_ctrl.plant import Effects, PlatformRig
-    from spinehil.hil import nodes
-    rig = nodes.RigNode(PlatformRig(g, effects=Effects.none()), codec)
-    ctrl = nodes.ControllerNode(g, models, codec, "improved", expect_noise=False)
+    from spinehil.hil.nodes import RigNode
+    rig = RigNode(PlatformRig(g, effects=Effects.none()), codec)
     for k in range(5):
         for st, payload in rig.tick(k * 1e-3):
             ctrl.on_sensors(payload, k * 1e-3)
         ctrl.control(k * 1e-3)
 
 
-def _warm_up_model(make_node) -> None:
-    """Answer a few poses near neutral with a throwaway model node (``make_node()``, built as the
-    real one) before the process declares itself alive: the first call compiles or loads
-    the numba kernels of the tissues and the coupling (seconds after an edit of the
-    source), which mid-run stalled the model for 5.8 s and tripped the wrench deadline."""
-    node = make_node()
+def _warm_up_model(node) -> None:
+    """Answer a few poses near neutral with a throwaway model node (built as the real one)
+    before the process declares itself alive: the first call compiles or loads the numba
+    kernels of the tissues and the coupling (seconds after an edit of the source), which
+    mid-run would stall the model past the wrench deadline (docs/hil.md)."""
     for k in range(2 * 4 * 6 + 2):           # every tangent column refreshed at least once
         # a pose off neutral, moving: the coupling takes Newton steps (compiled on first use)
         pose = np.concatenate([node.g.p_EE0, [0.0, 0.01 * (k % 2), 0.0]])
@@ -321,13 +362,11 @@ def realtime_priority(priority: int) -> int | None:
     """Put the calling thread (the node's loop) under SCHED_FIFO at ``priority``; None
     where the system refuses (no CAP_SYS_NICE, not Linux).
 
-    DECISION: the loop thread only, once the start-up work (imports, compilation,
-    warm-up) is done. Measured on 2 cores: a compiling FIFO process starved the others
-    for 0.5 s; with zenoh's threads under FIFO too (they spin before they park, and a
-    FIFO thread yields to nobody below it) the model process got 50 answers a second
-    and the run stopped at 5 s; with the loop threads alone the run went whole. The
-    kernel's real-time throttling (95 % by default) keeps a runaway loop from locking
-    the machine; every loop here sleeps between its periods."""
+    The loop thread only, once the start-up work (imports, compilation, warm-up) is done:
+    a compiling FIFO process starves the others, and zenoh's threads under FIFO (they spin
+    before they park, and a FIFO thread yields to nobody below it) starve the model
+    (docs/hil.md, --rt). The kernel's real-time throttling (95 % by default) keeps a
+    runaway loop from locking the machine; every loop here sleeps between its periods."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         return priority
@@ -354,57 +393,47 @@ def _pin(node: str) -> None:
         pass
 
 
-def _run(a, sess, codec: Codec) -> int:
+# the mode of a process not given --mode: a rig holds the shaft (wrench mode), a model renders
+# the virtual specimen; the controller learns the run's mode from the supervisor's state
+DEFAULT_MODE = {"rig": "wrench", "controller": "wrench", "model": "virtual"}
+
+
+def _run(a, sess, key: bytes, run_id: bytes) -> int:
     from platform_ctrl.geometry import load_platform
-    from spinehil.hil import nodes
+    from platform_ctrl.plant import Effects
+    from spinehil.hil.assembly import build
     g = load_platform()
+    codec = Codec(key, run_id)
     if os.environ.get("SPINEHIL_PIN"):
         _pin(a.node)
-    if a.node == "rig":
-        if a.replay:
-            node = nodes.ReplayRigNode(a.replay, codec)
-        else:
-            from platform_ctrl.plant import Effects, PlatformRig, rigid_shaft
-            from spinehil.hil.lockstep import ImplantSpecimen, free_slot, implant_of
-            eff = Effects.parse(a.effects)
-            if a.mode == "implant":
-                spec = ImplantSpecimen(implant_of(name=a.implant), g)
-            else:
-                spec = rigid_shaft() if (a.mode or "wrench") == "wrench" else free_slot()
-            kw = dict(effects=eff, seed=a.seed, carry_weight=(a.mode or "wrench") != "wrench")
-            PlatformRig(g, spec, **kw).step(np.full(6, 5.0))   # compile before declaring liveliness
-            node = nodes.RigNode(PlatformRig(g, spec, **kw), codec)
-        if a.replay and a.takeover:
-            node.tick = _taking_over(node, sess, a.rig, codec)
-        loop = Loop(sess, a.rig, "rig", {"valves": node.on_valves}, ["sensors"])     # valves: at the next sample
-    elif a.node == "controller":
-        from platform_ctrl.actuator_model import load_identified
-        models = load_identified()
-        _warm_up_controller(g, codec, models)
-        node = nodes.ControllerNode(g, models, codec, "improved",
-                                    deadlines={"sensors": a.deadline_ms / 1e3, "wrench": a.deadline_ms / 1e3})
-        loop = Loop(sess, a.rig, "controller", {"sensors": node.on_sensors, "wrench": node.on_wrench,
-                                                "state": node.on_state}, ["pose", "valves", "status"],
-                    wake=("sensors",))
-    elif a.node == "model":
-        from vertebra_model.model import Segment
-        mode = a.mode or "virtual"
-        tissues = Segment(facets=a.facets) if mode == "virtual" else Segment(facets=a.facets, disc=False)
-        from spinehil.hil.lockstep import share_axes_of
-        axes, centre = share_axes_of(a.implant)
-        def make_node():
-            return nodes.ModelNode(tissues, g, codec, mode, a.facets, share_axes=axes, share_centre=centre)
-        _warm_up_model(make_node)
-        node = make_node()
-        node.takeover = a.takeover
-        loop = Loop(sess, a.rig, f"model-{a.facets}", {"pose": node.on_pose, "state": node.on_state},
-                    ["wrench"], wake=("pose",))
-    else:
+    proto = None
+    if a.node == "supervisor" or a.protocol:
         from spinehil.hil.protocol import load_protocol
         proto = load_protocol(a.protocol or "demo")
-        node = nodes.SupervisorNode(proto, codec, a.mode, status_deadline=max(0.05, 2 * a.deadline_ms / 1e3))
+    if a.node == "supervisor":
+        from spinehil.hil.preflight import check
+        mode = a.mode or proto.mode
+        check(proto, mode, a.implant if mode == "implant" else None, a.facets)   # before anything moves
+    models = None
+    if a.node == "controller" and a.models:
+        from platform_ctrl.actuator_model import load_identified
+        models = load_identified(a.models)
+    part, = build(a.mode or DEFAULT_MODE.get(a.node), proto, only=a.node, facets=a.facets,
+                  effects=Effects.parse(a.effects), seed=a.seed, key=key, implant=a.implant,
+                  replay=a.replay, deadline_s=a.deadline_ms / 1e3, takeover=a.takeover, geometry=g,
+                  models=models, run_id=run_id)
+    node = part.node
+    if a.node == "rig" and not a.replay:
+        part.make().rig.step(np.full(6, 5.0))     # compile before declaring liveliness
+    if a.node == "rig" and a.replay and a.takeover:
+        node.tick = _taking_over(node, sess, a.rig, codec)
+    elif a.node == "controller":
+        _warm_up_controller(part.make(), g, codec)
+    elif a.node == "model":
+        _warm_up_model(part.make())
+    loop = Loop(sess, a.rig, part, run_id, takeover=a.takeover)
+    if a.node == "supervisor":
         node.arm()
-        loop = Loop(sess, a.rig, "supervisor", {"status": node.on_status}, ["state"])
         started = {"done": False, "all_alive": None}
         expected = {n for n in a.expect.split(",") if n}
         present: set[str] = set()
@@ -434,23 +463,31 @@ def _run(a, sess, codec: Codec) -> int:
                     node.safe(t, f"processes {sorted(expected - present)} never came up")
             if node.state in ("done", "safe"):
                 started.setdefault("t_end", t)
-                if a.duration is None and t > started["t_end"] + 0.5:
+                if a.duration is None and t > started["t_end"] + a.linger:
                     loop.stop = True
         _stop_on_signals(loop)
         rt = _go_realtime(a)
-        loop.run(node.tick, node.period, a.duration, on_tick=watch)
+        loop.run(node.tick, part.period, a.duration, on_tick=watch)
         print(json.dumps({"state": node.state, "reason": node.reason, "t_protocol": node.t_protocol,
                           "ticks": loop.ticks, "overruns": loop.overruns,
                           "max_tick_gap_ms": round(loop.max_gap * 1e3, 2), "rt_priority": rt}), flush=True)
         return 0
     _stop_on_signals(loop)
+    if a.node == "rig" and hasattr(node, "estop"):
+        signal.signal(signal.SIGUSR1, lambda *_: node.estop())     # the simulated rig's e-stop button
+        import zenoh
+
+        def on_token(sample):                  # a dead controller: hold at once, not at the deadline
+            if sample.kind == zenoh.SampleKind.DELETE:
+                node.commander_lost("the controller is dead (liveliness lost)")
+        loop.watch = sess.liveliness().declare_subscriber(f"{loop.k['alive']}/controller", on_token)
     rt = _go_realtime(a)
     tick = getattr(node, "tick", None) or (lambda t: [])
-    loop.run(tick, getattr(node, "period", 1e-3), a.duration)
+    loop.run(tick, part.period or 1e-3, a.duration)
     report = {"node": a.node, "ticks": loop.ticks, "overruns": loop.overruns, "superseded": loop.superseded,
               "max_tick_gap_ms": round(loop.max_gap * 1e3, 2),
-              "accepted": node.counters.accepted, "rejected": node.counters.rejected,
-              "reasons": node.counters.reasons, "rt_priority": rt}
+              "accepted": node.inbox.accepted, "rejected": node.inbox.rejected,
+              "reasons": node.inbox.reasons, **loop.counts(), "rt_priority": rt}
     if a.node == "controller":
         report["safe_reason"] = node.guard.reason
     print(json.dumps(report), flush=True)

@@ -6,8 +6,8 @@ payloads exactly as published (:mod:`spinehil.hil.messages`, message encoding
 :data:`ENCODING`); each message type has a schema whose data is a JSON
 description of its binary layout (:func:`layout_schema`). ``log_time`` is the
 receive time [ns], ``publish_time`` the sender's ``t_send_ns`` [ns] and
-``sequence`` its ``seq``. Run metadata (protocol, mode, model, rig, git commit,
-start time, loop dt, units table) are MCAP metadata records.
+``sequence`` its ``seq``. Run metadata (protocol, mode, model, rig, run id, git
+commit, start time, loop dt, units table) are MCAP metadata records.
 
 Crash safety: messages go into a chunk that is closed, written and flushed to
 the operating system at least every ``flush_interval`` (0.05 s) of wall time,
@@ -16,15 +16,27 @@ recorder leaves no footer and perhaps half a chunk at the end;
 :func:`read_recording` reads such a file record by record and stops at the
 first incomplete record. :meth:`Recorder.close` writes the summary and footer.
 
+Lag: the recorder measures how far behind it is (:class:`LagMonitor`: receive wall
+time minus the sender's ``t_send_ns``, the backlog of its queue, sequence gaps) and
+writes it into the recording (``spinehil.recorder_lag`` metadata every second, a
+summary in ``spinehil.end``). The process's queue is bounded (:data:`QUEUE_SAMPLES`,
+oldest dropped first): when it cannot keep up it records the newest data and the
+recording counts what is missing, instead of falling seconds behind.
+
+Authentication: :func:`read_recording` with the run key verifies every message (run id
+and tag) and drops, counting by reason, those that fail; without the key every
+message is read unauthenticated (``Message.authenticated`` false), and the exports
+refuse such data unless explicitly allowed (``allow_unauthenticated``).
+
 Not thread-safe: one thread writes (the standalone process drains a queue
-filled by the Zenoh callback).
+filled by Zenoh).
 
 Command line::
 
-    python -m spinehil.hil.recorder --rig sim --out DIR [--key-file PATH]   # record until SIGTERM/SIGINT
+    python -m spinehil.hil.recorder --rig sim --out DIR [--key-file PATH] [--run-id HEX]  # record until SIGTERM
     python -m spinehil.hil.recorder info FILE [--key-file PATH]
-    python -m spinehil.hil.recorder csv FILE OUT.csv [--key-file PATH]      # + OUT_desired.csv
-    python -m spinehil.hil.recorder foxglove FILE OUT.mcap [--key-file PATH] # JSON copy for Foxglove
+    python -m spinehil.hil.recorder csv FILE OUT.csv [--key-file PATH | --allow-unauthenticated]  # + OUT_desired.csv
+    python -m spinehil.hil.recorder foxglove FILE OUT.mcap [--key-file PATH | --allow-unauthenticated]
     python -m spinehil.hil.recorder repair FILE OUT.mcap    # complete copy of a killed recording
 """
 
@@ -38,6 +50,7 @@ import hmac
 import io
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -49,14 +62,21 @@ from typing import Iterator
 
 import numpy as np
 
+from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
-from spinehil.core.files import write_atomic
-from spinehil.hil.messages import HEADER, LAYOUTS, MAGIC, TAG_LEN, VERSION, Codec, Message, body_size, keys
+from spinehil.core.files import write_atomic, write_text
+from spinehil.hil.messages import (FLAG_TAKEOVER, HEADER, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
+                                   Codec, Message, body_size, keys, layout, parse_run_id, schema)
+from spinehil.hil.transport import DEFAULT_PORT, read_key, session
 
 ENCODING = "spinehil-v1"                  # MCAP message encoding: spinehil.hil.messages, version 1
 SCHEMA_ENCODING = "spinehil-layout-json"  # MCAP schema encoding: JSON description of a layout
 PROFILE = "spinehil"
 FLUSH_INTERVAL_S = 0.05                   # wall time between flushes (issue: <= 100 ms)
+QUEUE_SAMPLES = 8192                      # the process's queue bound: ~1.2 s of a run's ~7 k messages/s
+LAG_RECORD_PERIOD_S = 1.0                 # a spinehil.recorder_lag metadata record this often (wall time)
+HEARTBEAT_PERIOD_S = 0.002                # the recorder's heartbeat (docs/recording.md, Heartbeat)
+UNKNOWN_RUN = "unknown"                   # metadata run_id of a recorder started without --run-id
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")
 _KNOWN_OPCODES = set(range(0x01, 0x10))
@@ -64,37 +84,12 @@ _KNOWN_OPCODES = set(range(0x01, 0x10))
 
 # ------------------------------------------------------------------ schemas and metadata
 
-def _units_list(unit: str, n: int) -> list[str]:
-    parts = unit.split(",")
-    return parts if len(parts) == n else [unit] * n
-
-
 def layout_schema(tid: int) -> dict:
-    """JSON-able description of message type ``tid``'s binary layout (the MCAP schema data)."""
-    name, fields = LAYOUTS[tid]
-    body, off = [], HEADER.size
-    for fname, n, unit in fields:
-        body.append({"name": fname, "type": "f64", "count": n, "offset": off, "unit": unit,
-                     "units": _units_list(unit, n)})
-        off += 8 * n
-    return {
-        "name": name, "type_id": tid, "version": VERSION, "byte_order": "little",
-        "size": HEADER.size + body_size(tid) + TAG_LEN,
-        "header": {"size": HEADER.size, "struct": HEADER.format, "fields": [
-            {"name": "magic", "type": "char[2]", "offset": 0, "value": MAGIC.decode()},
-            {"name": "version", "type": "u8", "offset": 2, "value": VERSION},
-            {"name": "type", "type": "u8", "offset": 3, "value": tid},
-            {"name": "seq", "type": "u32", "offset": 4, "unit": "1", "doc": "per stream, from 0"},
-            {"name": "t_sample", "type": "f64", "offset": 8, "unit": "s", "doc": "run time of the sample"},
-            {"name": "t_send_ns", "type": "u64", "offset": 16, "unit": "ns",
-             "doc": "sender's wall clock (time.time_ns) when published"},
-            {"name": "body_len", "type": "u32", "offset": 24, "unit": "byte", "value": body_size(tid)},
-            {"name": "flags", "type": "u32", "offset": 28, "bits": {"0": "safe", "1": "takeover"}},
-        ]},
-        "body": {"size": body_size(tid), "fields": body, "doc": "f64 fields in SI units"},
-        "tag": {"offset": HEADER.size + body_size(tid), "size": TAG_LEN,
-                "doc": "HMAC-SHA256(run key, header + body), first 16 bytes; zeros without a run key"},
-    }
+    """JSON-able description of message type ``tid``'s binary layout (the MCAP schema data):
+    the header and tag of :func:`spinehil.hil.messages.schema` with the type's own layout."""
+    sch = schema()
+    return {**layout(tid), "version": VERSION, "byte_order": "little", "header": sch["header"],
+            "tag": {**sch["tag"], "offset": HEADER.size + body_size(tid)}}
 
 
 def units_table() -> dict[str, str]:
@@ -121,29 +116,166 @@ def key_fingerprint(key: bytes) -> str:
     return hashlib.sha256(b"spinehil run key" + key).hexdigest()[:16] if key else ""
 
 
-def read_key_file(path: str | Path | None) -> bytes:
-    """The run key: the file's bytes without surrounding whitespace (as spinehil.hil.realtime
-    reads it); no file -> b"" (no authentication)."""
-    if not path:
-        return b""
-    try:
-        return Path(path).read_bytes().strip()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the run key: {exc}") from None
-
-
 def _as_text(v) -> str:
     return v if isinstance(v, str) else json.dumps(v, allow_nan=False, default=str)
 
 
-def _header_of(payload: bytes) -> tuple[int, int, int] | None:
-    """(type id, seq, t_send_ns) of a payload that starts with a spinehil header, else None."""
+def _header_of(payload: bytes) -> tuple | None:
+    """The header of a payload that starts with a spinehil header (the fields of
+    :data:`spinehil.hil.messages.HEADER`: magic, version, type, source, run id, seq, flags,
+    t_sample, t_send_ns, body_len), else None."""
     if len(payload) < HEADER.size:
         return None
-    magic, ver, tid, seq, _, t_ns, _, _ = HEADER.unpack_from(payload)
-    if magic != MAGIC or ver != VERSION:
+    head = HEADER.unpack_from(payload)
+    if head[0] != MAGIC or head[1] != VERSION:
         return None
-    return tid, seq, t_ns
+    return head
+
+
+def _run_id_of(payload: bytes) -> bytes | None:
+    """The run id in a payload's header (None when it is too short to have one)."""
+    return payload[8:8 + RUN_ID_LEN] if len(payload) >= HEADER.size else None
+
+
+class LagMonitor:
+    """How far behind the recorder is (docs/recording.md, Lag).
+
+    ``message(recv_ns, send_ns)`` per recorded message: its lag, receive wall time minus the
+    sender's ``t_send_ns`` (same host: the time it waited in the transport and the recorder's
+    queue; across hosts the clock offset adds in). ``behind`` [s]: the wall time during which
+    some message had waited longer than ``threshold`` (the flush interval) before the recorder
+    took it, the union of the intervals [t_send + threshold, t_recv]. ``drained(n, empty)`` per
+    drain of the queue: ``max_backlog`` is the most messages taken between two moments the
+    queue was found empty. ``sequence(...)``: gaps in a series' ``seq`` are messages that never
+    reached the recorder (dropped by its bounded queue or the transport): ``missing``.
+    ``loop(now)``: the longest pause of the recorder's loop (``max_loop_gap``, monotonic s)."""
+
+    MAX_SERIES = 4096          # a flood of forged series cannot grow the table without bound
+
+    def __init__(self, threshold_s: float, queue_bound: int | None = None):
+        self.threshold_ns = int(round(threshold_s * 1e9))
+        self.queue_bound = queue_bound
+        self.n = 0
+        self.sum_lag_ns = 0
+        self.min_lag_ns: int | None = None
+        self.max_lag_ns: int | None = None
+        self.last_lag_ns: int | None = None
+        self.period_max_lag_ns: int | None = None
+        self.behind_ns = 0
+        self._behind_until = 0
+        self.max_backlog = 0
+        self.period_max_backlog = 0
+        self._backlog = 0
+        self.missing: dict[str, int] = collections.Counter()
+        self._last_seq: dict[tuple, int] = {}
+        self.max_loop_gap = 0.0
+        self._last_loop: float | None = None
+
+    def message(self, recv_ns: int, send_ns: int) -> None:
+        lag = recv_ns - send_ns
+        self.sum_lag_ns += lag
+        self.last_lag_ns = lag
+        if self.n:
+            if lag > self.max_lag_ns:
+                self.max_lag_ns = lag
+            elif lag < self.min_lag_ns:
+                self.min_lag_ns = lag
+        else:
+            self.max_lag_ns = self.min_lag_ns = lag
+        self.n += 1
+        if self.period_max_lag_ns is None or lag > self.period_max_lag_ns:
+            self.period_max_lag_ns = lag
+        if lag > self.threshold_ns:
+            start = max(send_ns + self.threshold_ns, self._behind_until)
+            if recv_ns > start:
+                self.behind_ns += recv_ns - start
+                self._behind_until = recv_ns
+
+    def sequence(self, topic: str, series: tuple, seq: int) -> None:
+        last = self._last_seq.get(series)
+        if last is None:
+            if len(self._last_seq) < self.MAX_SERIES:
+                self._last_seq[series] = seq
+            return
+        if seq > last:
+            if seq > last + 1:
+                self.missing[topic] += seq - last - 1
+            self._last_seq[series] = seq
+
+    def drained(self, n: int, empty: bool) -> None:
+        self._backlog += n
+        self.max_backlog = max(self.max_backlog, self._backlog)
+        self.period_max_backlog = max(self.period_max_backlog, self._backlog)
+        if empty:
+            self._backlog = 0
+
+    def loop(self, now: float) -> None:
+        if self._last_loop is not None:
+            self.max_loop_gap = max(self.max_loop_gap, now - self._last_loop)
+        self._last_loop = now
+
+    @staticmethod
+    def _s(ns: int | None) -> float | None:
+        return None if ns is None else ns / 1e9
+
+    def summary(self, period: bool = False) -> dict:
+        """JSON-able state: lags [s] (None before the first message), ``behind`` [s], backlog,
+        missing messages; ``period``: also the maxima since the last call with ``period``,
+        which it resets."""
+        out = {"messages_measured": self.n, "lag [s]": self._s(self.last_lag_ns),
+               "max_lag [s]": self._s(self.max_lag_ns), "min_lag [s]": self._s(self.min_lag_ns),
+               "mean_lag [s]": self.sum_lag_ns / self.n / 1e9 if self.n else None,
+               "behind [s]": self.behind_ns / 1e9, "threshold [s]": self.threshold_ns / 1e9,
+               "max_backlog": self.max_backlog, "queue_bound": self.queue_bound,
+               "missing": int(sum(self.missing.values())), "missing_by_topic": dict(self.missing),
+               "max_loop_gap [s]": self.max_loop_gap}
+        if period:
+            out["period_max_lag [s]"] = self._s(self.period_max_lag_ns)
+            out["period_max_backlog"] = self.period_max_backlog
+            self.period_max_lag_ns, self.period_max_backlog = None, 0
+        return out
+
+
+class Heartbeat:
+    """The recorder's authenticated heartbeat: a ``heartbeat`` message (body ``period`` [s])
+    every ``period`` seconds, encoded by ``codec`` (``Codec(key, run_id, "recorder")``) and
+    published on :func:`heartbeat_key`, so that the supervisor sees when the recorder's loop
+    stalls. ``t_sample``: seconds since the heartbeat started (the recorder's own clock);
+    ``seq`` from 0, +1 per beat."""
+
+    def __init__(self, codec: Codec, period: float = HEARTBEAT_PERIOD_S, now: float | None = None):
+        if codec.source != "recorder":
+            raise InputError(f"the recorder's heartbeat is published as source recorder, not {codec.source}")
+        if not period > 0:
+            raise InputError(f"heartbeat period {period} s: must be > 0")
+        self.codec, self.period = codec, float(period)
+        self.t0 = time.monotonic() if now is None else now
+        self.next = self.t0
+        self.seq = 0
+
+    def due(self, now: float) -> bool:
+        return now >= self.next
+
+    def beat(self, now: float, t_send_ns: int | None = None) -> bytes:
+        """The next heartbeat payload (and schedule the one after it)."""
+        payload = self.codec.encode("heartbeat", self.seq, now - self.t0, {"period": [self.period]},
+                                    t_send_ns=t_send_ns)
+        self.seq += 1
+        self.next += self.period
+        if self.next <= now:                 # after a stall: on from now, no burst of late beats
+            self.next = now + self.period
+        return payload
+
+
+def heartbeat_key(rig: str = "sim") -> str:
+    """The key expression of the recorder's heartbeat: ``spinehil/<rig>/heartbeat/recorder``."""
+    return keys(rig)["heartbeat"] + "/recorder"
+
+
+def heartbeat_codec(key: bytes | None, run_id: bytes | None) -> Codec:
+    """The codec of the recorder's heartbeat: the run key (b"" without), the run id (zeros
+    when unknown: the supervisor then rejects it as another run's) and source ``recorder``."""
+    return Codec(key or b"", run_id or NO_RUN, "recorder")
 
 
 # ------------------------------------------------------------------ writing
@@ -154,9 +286,18 @@ class Recorder:
     ``metadata``: run description (protocol, mode, model, rig, loop_dt [s], ...);
     values that are not strings are stored as JSON. The recorder adds
     ``start_time`` (ISO 8601, UTC), ``start_time_ns``, ``git_commit`` (if not
-    given and available), ``format``, ``flush_interval [s]`` and ``authenticated``;
-    the units table is its own metadata record ``spinehil.core.units``. ``key`` (optional) is only used for a
-    fingerprint in the metadata and to count messages whose tag is bad.
+    given and available), ``format``, ``flush_interval [s]``, ``authenticated`` and ``run_id``
+    (16 hex digits, or ``unknown``); the units table is its own metadata record
+    ``spinehil.units``. ``key`` (optional) is only used for a fingerprint in the metadata
+    and to count messages whose tag is bad; ``run_id`` (8 bytes, optional) to count
+    messages of another run as bad. Every payload is recorded, bad or not; the run ids
+    seen are counted (``run_ids`` in ``spinehil.end``).
+
+    Lag (:class:`LagMonitor`, :attr:`lag`): every write with ``lag=True`` (the default)
+    measures the message's lag (``log_time_ns`` minus its ``t_send_ns``) and its sequence;
+    the caller that drains a queue reports it (``lag.drained``, ``lag.loop``). Every
+    ``lag_period`` [s] (wall time) and at close a ``spinehil.recorder_lag`` metadata record
+    holds :meth:`LagMonitor.summary`; ``spinehil.end`` has it as ``recorder_lag`` (JSON).
 
     ``flush_interval`` [s, wall time]: the longest time a message stays in
     memory before it is written and flushed to the OS. It is checked on every
@@ -168,8 +309,9 @@ class Recorder:
     """
 
     def __init__(self, path: str | Path, metadata: dict | None = None, *, key: bytes | None = None,
-                 flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False,
-                 compression: str = "zstd", overwrite: bool = False):
+                 run_id: bytes | None = None, flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False,
+                 compression: str = "zstd", overwrite: bool = False, queue_bound: int | None = None,
+                 lag_period: float = LAG_RECORD_PERIOD_S):
         from mcap.writer import CompressionType, Writer
 
         if not 0 < flush_interval <= 0.1:
@@ -181,6 +323,8 @@ class Recorder:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise InputError(f"compression {compression!r}: one of {', '.join(comp)}")
+        if run_id is not None and len(run_id) != RUN_ID_LEN:
+            raise InputError(f"run id must be {RUN_ID_LEN} bytes, got {len(run_id)}")
         self.flush_interval, self.fsync = flush_interval, fsync
         try:
             self._file = open(self.path, "wb")
@@ -192,12 +336,18 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self.counts: dict[str, int] = collections.Counter()
         self.bad: dict[str, int] = collections.Counter()
+        self.bad_reasons: dict[str, int] = collections.Counter()
+        self.run_ids: dict[bytes, int] = {}   # run id -> payloads carrying it (the first 64 run ids)
+        self.lag = LagMonitor(flush_interval, queue_bound)
+        self.lag_period = lag_period
+        self._next_lag_record = time.monotonic() + lag_period
         self.count = 0            # messages written
         self.flushed = 0          # messages on disk (in the OS) after the last flush
         self.flushes = 0
         self.max_flush_delay = 0.0  # longest wall time a message waited for its flush [s]
         self._pending_since = 0.0   # time.monotonic() of the oldest unflushed message
         self._key = key
+        self._run_id = bytes(run_id) if run_id is not None else None
         self._closed = False
         now_ns = time.time_ns()
         meta = {k: _as_text(v) for k, v in (metadata or {}).items()}
@@ -212,9 +362,10 @@ class Recorder:
         meta["authenticated"] = "true" if key else ("unknown" if key is None else "false")
         if key:
             meta["run_key_fingerprint"] = key_fingerprint(key)
+        meta["run_id"] = run_id.hex() if run_id is not None else UNKNOWN_RUN
         self.metadata = meta
         self._w.add_metadata("spinehil.run", meta)
-        self._w.add_metadata("spinehil.core.units", units_table())
+        self._w.add_metadata("spinehil.units", units_table())
         self.flush()
 
     @staticmethod
@@ -233,7 +384,7 @@ class Recorder:
         return self._schemas[tid]
 
     def _channel(self, topic: str, head) -> int:
-        tid = head[0] if head is not None and head[0] in LAYOUTS else None
+        tid = head[2] if head is not None and head[2] in LAYOUTS else None
         sid = self._schema(tid) if tid is not None else 0
         meta = {"stream": LAYOUTS[tid][0] if tid is not None else "", "units": json.dumps(
             {f: u for f, _, u in LAYOUTS[tid][1]}) if tid is not None else ""}
@@ -241,8 +392,14 @@ class Recorder:
                                                          schema_id=sid, metadata=meta)
         return self._channels[topic]
 
-    def write(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None:
-        """Record one payload as received on ``topic`` at ``log_time_ns`` [ns] (default: now)."""
+    def _bad(self, topic: str, why: str) -> None:
+        self.bad[topic] += 1
+        self.bad_reasons[why] += 1
+
+    def write(self, topic: str, payload: bytes, log_time_ns: int | None = None, *, lag: bool = True) -> None:
+        """Record one payload as received on ``topic`` at ``log_time_ns`` [ns] (default: now).
+        ``lag``: measure its lag and sequence (false where ``log_time_ns`` is not a receive
+        wall time, e.g. a lockstep run's)."""
         if self._closed:
             raise InputError(f"{self.path}: recording is closed")
         payload = bytes(payload)
@@ -254,14 +411,27 @@ class Recorder:
             ch = self._channel(topic, head)
         if head is None:
             seq, t_send = 0, log_time_ns
-            self.bad[topic] += 1
+            self._bad(topic, "not a spinehil message of this version")
         else:
-            seq, t_send = head[1], head[2]
-            if self._key:
+            _, _, _, source, run_id, seq, flags, _, t_send, _ = head
+            n_run = self.run_ids.get(run_id)
+            if n_run is not None:
+                self.run_ids[run_id] = n_run + 1
+            elif len(self.run_ids) < 64:
+                self.run_ids[run_id] = 1
+            good = True
+            if self._run_id is not None and run_id != self._run_id:
+                self._bad(topic, "another run's id")
+                good = False
+            elif self._key:
                 end = len(payload) - TAG_LEN
                 tag = hmac.new(self._key, payload[:end], hashlib.sha256).digest()[:TAG_LEN]
                 if end < HEADER.size or not hmac.compare_digest(tag, payload[end:]):
-                    self.bad[topic] += 1
+                    self._bad(topic, "bad tag (not signed with the run key)")
+                    good = False
+            if good and lag:             # forged or foreign messages do not move the lag figures
+                self.lag.message(int(log_time_ns), t_send)
+                self.lag.sequence(topic, (topic, source, run_id, flags & FLAG_TAKEOVER), seq)
         if self.count == self.flushed:
             self._pending_since = time.monotonic()
         self._w.add_message(channel_id=ch, log_time=int(log_time_ns), data=payload,
@@ -287,14 +457,27 @@ class Recorder:
         self.flushes += 1
 
     def flush_if_due(self, now: float | None = None) -> bool:
-        """Flush when the oldest unflushed message waited ``flush_interval``; ``now``:
-        time.monotonic() [s] if the caller has it. True when it flushed."""
-        if self._closed or self.count == self.flushed:
+        """Flush when the oldest unflushed message waited ``flush_interval``, and write the
+        periodic lag record when it is due; ``now``: time.monotonic() [s] if the caller has
+        it. True when it flushed."""
+        if self._closed:
             return False
-        if (time.monotonic() if now is None else now) - self._pending_since >= self.flush_interval:
+        now = time.monotonic() if now is None else now
+        if now >= self._next_lag_record:
+            self._next_lag_record = now + self.lag_period
+            if self.lag.n or self.lag.max_backlog:
+                self.add_metadata("spinehil.recorder_lag", self._lag_record())
+                return True
+        if self.count == self.flushed:
+            return False
+        if now - self._pending_since >= self.flush_interval:
             self.flush()
             return True
         return False
+
+    def _lag_record(self, final: bool = False) -> dict:
+        return {"time_ns": time.time_ns(), "final": final, "messages": self.count,
+                **self.lag.summary(period=True)}
 
     def close(self, summary: dict | None = None) -> None:
         """Write a ``spinehil.end`` metadata record, the summary (indexes, statistics) and the footer."""
@@ -304,10 +487,13 @@ class Recorder:
         info = {"end_time": _dt.datetime.fromtimestamp(end_ns / 1e9, _dt.timezone.utc).isoformat(),
                 "end_time_ns": str(end_ns), "messages": str(self.count),
                 "counts": json.dumps(dict(self.counts)), "bad": json.dumps(dict(self.bad)),
+                "bad_reasons": json.dumps(dict(self.bad_reasons)),
+                "run_ids": json.dumps({r.hex(): n for r, n in self.run_ids.items()}),
                 "flushes": str(self.flushes), "max_flush_delay [s]": f"{self.max_flush_delay:.6f}",
-                "closed": "clean"}
+                "recorder_lag": json.dumps(self.lag.summary()), "closed": "clean"}
         info.update({k: _as_text(v) for k, v in (summary or {}).items()})
         self._w.flush()
+        self._w.add_metadata("spinehil.recorder_lag", {k: _as_text(v) for k, v in self._lag_record(True).items()})
         self._w.add_metadata("spinehil.end", info)
         self._w.finish()
         self._file.flush()
@@ -352,7 +538,7 @@ class RecorderSink:
         self.recorder.write(self._keys.get(topic, topic), payload, now_ns)
 
     def __call__(self, stream: str, payload: bytes, now_s: float) -> None:
-        self.recorder.write(self._keys.get(stream, stream), payload, self._t0_ns + round(now_s * 1e9))
+        self.recorder.write(self._keys.get(stream, stream), payload, self._t0_ns + round(now_s * 1e9), lag=False)
 
     def flush_if_due(self, now: float | None = None) -> bool:
         return self.recorder.flush_if_due(now)
@@ -369,8 +555,16 @@ class Recording:
     ``log_time_ns[topic]``: their receive times. ``complete``: the footer was read
     (closed cleanly); otherwise ``damage`` says where and why reading stopped and
     ``trailing_bytes`` how many bytes after the last complete record were dropped.
-    ``skipped[topic]``: messages that did not decode (bad tag, format), ``reasons``
-    counts them by cause."""
+    ``skipped[topic]``: messages dropped (bad tag, another run's id, format), ``reasons``
+    counts them by cause.
+
+    ``authenticated``: read with the run key, so every message kept passed the tag check
+    (and the run id check, when ``run_id`` is known); false: read without the key, every
+    message is unauthenticated (``Message.authenticated`` false) and the exports refuse
+    it unless told otherwise. ``run_id``: the run id checked (hex; None when neither the
+    caller nor the metadata knew it), ``run_ids``: hex -> messages kept of each run id.
+    ``lag_history``: the recorder's periodic ``spinehil.recorder_lag`` records; :attr:`lag`
+    its summary."""
 
     path: str
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -382,10 +576,34 @@ class Recording:
     complete: bool = False
     damage: str | None = None
     trailing_bytes: int = 0
+    authenticated: bool = False
+    run_id: str | None = None
+    run_ids: dict[str, int] = field(default_factory=dict)
+    lag_history: list[dict] = field(default_factory=list)
 
     @property
     def n_messages(self) -> int:
         return sum(len(v) for v in self.messages.values())
+
+    @property
+    def lag(self) -> dict | None:
+        """The recorder's lag summary (:meth:`LagMonitor.summary`): from ``spinehil.end``,
+        else (a killed recorder) its last periodic record; None when it recorded none."""
+        end = self.metadata.get("spinehil.end", {})
+        if "recorder_lag" in end:
+            return json.loads(end["recorder_lag"])
+        return self.lag_history[-1] if self.lag_history else None
+
+    def refuse_unauthenticated(self, allow: bool, what: str = "export") -> None:
+        """InputError naming the file and the way out when it was read without the run key
+        and ``allow`` is false."""
+        if self.authenticated or allow:
+            return
+        raise InputError(
+            f"{self.path}: read without its run key, so its {self.n_messages} messages are unauthenticated "
+            f"(any publisher on the network could have written them); the {what} refuses them. Give the run "
+            f"key (--key-file RUN_KEY; key= in Python), or accept unauthenticated data explicitly "
+            f"(--allow-unauthenticated; allow_unauthenticated=True), which marks the result unauthenticated")
 
     @property
     def run(self) -> dict[str, str]:
@@ -498,17 +716,48 @@ def iter_recording(path: str | Path) -> Iterator[tuple[str, object]]:
     yield "end", scan
 
 
-def read_recording(path: str | Path, key: bytes = b"") -> Recording:
-    """Read a recording, complete or cut off by a kill, decoding every message with the
-    run ``key`` (b"" when authentication is off). InputError naming the file when it is
-    not an MCAP recording, or when ``key`` is not the run's key (fingerprint in the metadata)."""
-    codec = Codec(key)
-    rec = Recording(str(path))
+def _reason(exc: Exception) -> str:
+    """The cause of a dropped message, without its numbers and ids (one count per cause)."""
+    text = str(exc)
+    if "bad run token" in text:
+        return "bad tag (not signed with the run key)"
+    if "a message of another run" in text:
+        return "another run's id"
+    return re.sub(r"\d+", "#", text.split(" (")[0])[:80]
+
+
+def _metadata_run_id(rec: Recording) -> bytes | None:
+    text = rec.run.get("run_id", "")
+    if not text or text == UNKNOWN_RUN:
+        return None
+    try:
+        return parse_run_id(text)
+    except InputError:
+        raise InputError(f"{rec.path}: metadata run_id {text!r} is not a run id (16 hex digits)") from None
+
+
+def read_recording(path: str | Path, key: bytes = b"", run_id: bytes | None = None) -> Recording:
+    """Read a recording, complete or cut off by a kill.
+
+    With the run ``key``: every message is verified, its tag and its run id (``run_id``, else
+    the recording's ``run_id`` metadata; when neither is known only the tag, and
+    :attr:`Recording.run_ids` says which runs the messages came from); the messages that fail
+    are dropped and counted (``skipped`` per topic, ``reasons`` by cause). Without a key
+    (b""), every message is decoded unverified and marked unauthenticated
+    (``Message.authenticated`` false, :attr:`Recording.authenticated` false); when the run id
+    is known, messages of another run are still dropped. InputError naming the file when it is
+    not an MCAP recording, when ``key`` is not the run's key (fingerprint in the metadata) or
+    ``run_id`` not the run id in its metadata."""
+    rec = Recording(str(path), authenticated=bool(key))
     schemas: dict[int, str] = {}
     channels: dict[int, str] = {}
     skipped: collections.Counter = collections.Counter()
     reasons: collections.Counter = collections.Counter()
-    checked_key = False
+    run_ids: collections.Counter = collections.Counter()
+    codecs: dict[bytes, Codec] = {}
+    keyless = Codec(b"")
+    rid: bytes | None = None
+    checked = False
     for kind, r in iter_recording(path):
         if kind == "schema":
             schemas[r.id] = r.name
@@ -520,29 +769,55 @@ def read_recording(path: str | Path, key: bytes = b"") -> Recording:
             rec.log_time_ns.setdefault(r.topic, [])
         elif kind == "metadata":
             rec.metadata[r.name] = dict(r.metadata)
+            if r.name == "spinehil.recorder_lag":
+                rec.lag_history.append({k: json.loads(v) for k, v in r.metadata.items()})
         elif kind == "message":
-            if not checked_key:
-                checked_key = True
+            if not checked:            # the run metadata come first: check the key and run id once
+                checked = True
                 fp = rec.run.get("run_key_fingerprint")
                 if fp and key and fp != key_fingerprint(key):
                     raise InputError(f"{path}: the given run key is not this run's key "
                                      f"(fingerprint {key_fingerprint(key)}, recording {fp})")
+                meta_rid = _metadata_run_id(rec)
+                if run_id is not None and meta_rid is not None and bytes(run_id) != meta_rid:
+                    raise InputError(f"{path}: the given run id {bytes(run_id).hex()} is not this recording's "
+                                     f"({meta_rid.hex()})")
+                rid = bytes(run_id) if run_id is not None else meta_rid
+                rec.run_id = rid.hex() if rid is not None else None
             topic = channels.get(r.channel_id)
             if topic is None:
                 skipped["?"] += 1
                 reasons["message on an unknown channel"] += 1
                 continue
+            data = r.data
             try:
-                msg = codec.decode(r.data)
+                if key:
+                    # the run id checked is the run's; unknown: the message's own (tag only)
+                    mrid = rid if rid is not None else (_run_id_of(data) or NO_RUN)
+                    codec = codecs.get(mrid)
+                    if codec is None:
+                        codec = codecs[mrid] = Codec(key, mrid)
+                    msg = codec.decode(data)
+                else:
+                    msg = keyless.decode(data, verify=False)
+                    if rid is not None and msg.run_id != rid:
+                        raise InputError(f"{msg.kind}: a message of another run (run id {msg.run_id.hex()}, "
+                                         f"this run's {rid.hex()})")
             except InputError as exc:
                 skipped[topic] += 1
-                reasons[str(exc).split(" (")[0][:80]] += 1
+                reasons[_reason(exc)] += 1
                 continue
+            run_ids[msg.run_id] += 1
             rec.messages[topic].append(msg)
             rec.log_time_ns[topic].append(r.log_time)
         else:
             rec.complete, rec.damage, rec.trailing_bytes = r.complete, None if r.complete else r.damage, r.trailing
+    if not checked:
+        mrid = _metadata_run_id(rec)
+        rid = bytes(run_id) if run_id is not None else mrid
+        rec.run_id = rid.hex() if rid is not None else None
     rec.skipped, rec.reasons = dict(skipped), dict(reasons)
+    rec.run_ids = {r.hex(): n for r, n in run_ids.items()}
     return rec
 
 
@@ -596,7 +871,7 @@ def repair(recording_path: str | Path, out_path: str | Path) -> dict:
 
 # ------------------------------------------------------------------ export
 
-_WRENCH_CH = [("Fx", "N"), ("Fy", "N"), ("Fz", "N"), ("Mx", "Nm"), ("My", "Nm"), ("Mz", "Nm")]
+_WRENCH = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 
 
 def _series(msgs: list[Message], field_name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -613,14 +888,32 @@ def _hold(t_src: np.ndarray, v_src: np.ndarray, t: np.ndarray, strict: bool) -> 
     return v_src[np.clip(idx, 0, None)], idx >= 0
 
 
-def _write_csv(path: Path, header: list[str], data: np.ndarray, comments: list[str]) -> None:
-    def w(tmp: str) -> None:
-        with open(tmp, "w", newline="") as f:
-            for c in comments:
-                f.write(f"# {c}\n")
-            f.write(",".join(header) + "\n")
-            np.savetxt(f, data, fmt="%.10g", delimiter=",")
-    write_atomic(path, w)
+def _write_channels(path: Path, cols: list[tuple[list[str], np.ndarray]], t: np.ndarray, first: int,
+                    note: str | None = None) -> list[str]:
+    """Write ``t`` and the columns (channel names, SI values) from row ``first`` on as a channel
+    CSV (:func:`spinehil.core.channels.write_csv`: its units and resolution), with ``note`` as a
+    ``#`` comment line before the header (``read_csv`` skips it); returns the header."""
+    ch = {"t": t[first:]}
+    for names, v in cols:
+        ch.update({n: v[first:, j] for j, n in enumerate(names)})
+    write_csv(ch, path)
+    text = Path(path).read_text()
+    if note:
+        write_text(path, f"# {note}\n{text}")
+    return text.split("\n", 1)[0].strip().split(",")
+
+
+def _unauthenticated_note(path) -> str:
+    return (f"UNAUTHENTICATED: exported from {path} without its run key (--allow-unauthenticated): "
+            f"any publisher on the network could have written these data")
+
+
+def _check_one_run(rec: Recording) -> None:
+    """InputError when the messages kept come from several runs and the run id is unknown."""
+    if rec.run_id is None and len(rec.run_ids) > 1:
+        raise InputError(f"{rec.path}: messages of {len(rec.run_ids)} runs ({', '.join(sorted(rec.run_ids))}) and "
+                         f"no run id in the metadata (the recorder ran without --run-id): give the run's id "
+                         f"(--run-id HEX; run_id= in Python)")
 
 
 def desired_path_of(csv_path: str | Path) -> Path:
@@ -629,8 +922,10 @@ def desired_path_of(csv_path: str | Path) -> Path:
 
 
 def export_csv(recording_path: str | Path, csv_path: str | Path, key: bytes = b"",
-               rig: str | None = None, desired_path: str | Path | None = None) -> dict:
-    """Export a recording to channel CSV files (:mod:`spinehil.core.channels` names and units).
+               rig: str | None = None, desired_path: str | Path | None = None, *,
+               allow_unauthenticated: bool = False, run_id: bytes | None = None) -> dict:
+    """Export a recording to channel CSV files, written by
+    :func:`spinehil.core.channels.write_csv` (its channel names, units and resolution).
 
     One row per sensor sample, ``t [s]`` = its ``t_sample``. Measured file
     (``csv_path``): ``u1..u6 [V]`` (latest valve command with t_sample < t, i.e.
@@ -641,14 +936,22 @@ def export_csv(recording_path: str | Path, csv_path: str | Path, key: bytes = b"
     ``Fx..Mz`` = status ``target`` and ``Q1..Q6 [N]`` = status ``Q_target``, same
     rows. A stream absent from the recording drops its columns; leading rows
     before every present stream has a value are dropped. Returns a summary dict.
+
+    Read without the run ``key``, the data are unauthenticated: an InputError naming the
+    file, unless ``allow_unauthenticated``; then both files start with a comment line
+    ``# UNAUTHENTICATED: ...`` and the summary has ``authenticated`` false. Messages of
+    several runs in a recording without a run id are an InputError unless ``run_id`` picks one.
     """
-    rec = read_recording(recording_path, key)
+    rec = read_recording(recording_path, key, run_id)
+    rec.refuse_unauthenticated(allow_unauthenticated, "CSV export")
+    _check_one_run(rec)
+    note = None if rec.authenticated else _unauthenticated_note(recording_path)
     rig = rig or rec.rig()
     sensors = rec.stream("sensors", rig)
     if not sensors:
+        why = "; ".join(f"{n} x {r}" for r, n in sorted(rec.reasons.items(), key=lambda kv: -kv[1])[:3])
         raise InputError(f"{recording_path}: no decodable sensor samples on {keys(rig)['sensors']}"
-                         + (f" ({sum(rec.skipped.values())} messages did not decode: wrong run key?)"
-                            if rec.skipped else ""))
+                         + (f" ({sum(rec.skipped.values())} messages dropped: {why})" if rec.skipped else ""))
     t_all = np.array([m.t_sample for m in sensors])
     order = np.argsort(t_all, kind="stable")
     t_sorted = t_all[order]
@@ -659,27 +962,26 @@ def export_csv(recording_path: str | Path, csv_path: str | Path, key: bytes = b"
     p = np.array([sensors[i]["p"] for i in sel])
     s = np.array([sensors[i]["s"] for i in sel])
     valid = np.ones(len(t), bool)
-    cols: list[tuple[list[str], np.ndarray]] = []
+    cols: list[tuple[list[str], np.ndarray]] = []       # (channel names, SI values)
     valves, pose, status = rec.stream("valves", rig), rec.stream("pose", rig), rec.stream("status", rig)
     if valves:
         u, ok = _hold(*_series(valves, "u"), t, strict=True)
-        cols.append(([f"u{i} [V]" for i in range(1, 7)], u))
+        cols.append(([f"u{i}" for i in range(1, 7)], u))
         valid &= ok
-    cols += [([f"p{i} [bar]" for i in range(1, 7)], p / 1e5), ([f"s{i} [mm]" for i in range(1, 7)], s * 1e3),
-             ([f"Q{i} [N]" for i in range(1, 7)], Q)]
+    cols += [([f"p{i}" for i in range(1, 7)], p), ([f"s{i}" for i in range(1, 7)], s),
+             ([f"Q{i}" for i in range(1, 7)], Q)]
     if pose:
         x, ok = _hold(*_series(pose, "pose"), t, strict=False)
-        cols.append((["x [mm]", "y [mm]", "z [mm]", "phix [deg]", "phiy [deg]", "phiz [deg]"],
-                     np.hstack([x[:, :3] * 1e3, np.degrees(x[:, 3:])])))
+        cols.append((["x", "y", "z", "phix", "phiy", "phiz"], x))
         valid &= ok
     desired = []
     if status:
         meas, ok = _hold(*_series(status, "measured"), t, strict=False)
-        cols.append(([f"{n} [{u}]" for n, u in _WRENCH_CH], meas))
+        cols.append((list(_WRENCH), meas))
         valid &= ok
         target, _ = _hold(*_series(status, "target"), t, strict=False)
         q_t, _ = _hold(*_series(status, "Q_target"), t, strict=False)
-        desired = [([f"{n} [{u}]" for n, u in _WRENCH_CH], target), ([f"Q{i} [N]" for i in range(1, 7)], q_t)]
+        desired = [(list(_WRENCH), target), ([f"Q{i}" for i in range(1, 7)], q_t)]
         loop_dt = np.array([m["loop_dt"][0] for m in status])
         loop_dt = loop_dt[loop_dt > 0]
     else:
@@ -687,23 +989,14 @@ def export_csv(recording_path: str | Path, csv_path: str | Path, key: bytes = b"
     first = int(np.argmax(valid)) if valid.any() else len(t)
     if first >= len(t):
         raise InputError(f"{recording_path}: no sensor sample after the first valve/pose/status message")
-    header = ["t [s]"] + [n for names, _ in cols for n in names]
-    data = np.hstack([t[:, None]] + [v for _, v in cols])[first:]
-    src = Path(recording_path).name
-    note = [f"spinehil recording export of {src}: one row per sensor sample (t = t_sample)",
-            "u = latest valve command sent before t; pose, F, M = status/pose of the sample (measured)"]
-    _write_csv(Path(csv_path), header, data, note)
-    out = {"measured": str(csv_path), "rows": int(len(data)), "dropped_leading": first,
+    header = _write_channels(Path(csv_path), cols, t, first, note)
+    out = {"measured": str(csv_path), "rows": int(len(t) - first), "dropped_leading": first,
            "columns": header, "desired": None, "complete": rec.complete, "damage": rec.damage,
-           "skipped": rec.skipped}
+           "skipped": rec.skipped, "reasons": rec.reasons, "authenticated": rec.authenticated,
+           "run_id": rec.run_id}
     if desired:
         dpath = Path(desired_path) if desired_path is not None else desired_path_of(csv_path)
-        dheader = ["t [s]"] + [n for names, _ in desired for n in names]
-        ddata = np.hstack([t[:, None]] + [v for _, v in desired])[first:]
-        _write_csv(dpath, dheader, ddata,
-                   [f"spinehil recording export of {src}: desired side, same rows as {Path(csv_path).name}",
-                    "F, M = target wrench of the legs at the TCP (status.target); Q = leg force targets"])
-        out["desired"], out["desired_columns"] = str(dpath), dheader
+        out["desired"], out["desired_columns"] = str(dpath), _write_channels(dpath, desired, t, first, note)
     if loop_dt.size:
         out["loop_dt [s]"] = {"mean": float(loop_dt.mean()), "max": float(loop_dt.max()),
                               "p99": float(np.percentile(loop_dt, 99))}
@@ -722,13 +1015,17 @@ def _json_schema(tid: int) -> dict:
     return {"title": f"spinehil.{name}", "type": "object", "properties": props}
 
 
-def export_foxglove(recording_path: str | Path, out_path: str | Path, key: bytes = b"") -> dict:
+def export_foxglove(recording_path: str | Path, out_path: str | Path, key: bytes = b"", *,
+                    allow_unauthenticated: bool = False, run_id: bytes | None = None) -> dict:
     """Copy a recording into an MCAP file of JSON messages (``json``/``jsonschema``) that
     Foxglove and other tools plot without knowing our binary layout. Topics get a leading
-    ``/`` (``/spinehil/sim/sensors``); times and metadata are kept."""
+    ``/`` (``/spinehil/sim/sensors``); times and metadata are kept. Without the run ``key``
+    an InputError (unauthenticated data) unless ``allow_unauthenticated``; then a
+    ``spinehil.authentication`` metadata record marks the copy unauthenticated."""
     from mcap.writer import Writer
 
-    rec = read_recording(recording_path, key)
+    rec = read_recording(recording_path, key, run_id)
+    rec.refuse_unauthenticated(allow_unauthenticated, "Foxglove export")
 
     def w(tmp: str) -> None:
         with open(tmp, "wb") as f:
@@ -736,6 +1033,9 @@ def export_foxglove(recording_path: str | Path, out_path: str | Path, key: bytes
             wr.start(profile="", library="spinehil-recorder foxglove export")
             for name, data in rec.metadata.items():
                 wr.add_metadata(name, data)
+            wr.add_metadata("spinehil.authentication", {
+                "authenticated": "true" if rec.authenticated else "false", "run_id": rec.run_id or UNKNOWN_RUN,
+                "note": "verified with the run key" if rec.authenticated else _unauthenticated_note(recording_path)})
             sids: dict[str, int] = {}
             merged = []
             for topic, msgs in rec.messages.items():
@@ -758,7 +1058,8 @@ def export_foxglove(recording_path: str | Path, out_path: str | Path, key: bytes
                                publish_time=m.t_send_ns, sequence=m.seq)
             wr.finish()
     write_atomic(out_path, w)
-    return {"out": str(out_path), "messages": rec.n_messages, "topics": sorted(rec.messages)}
+    return {"out": str(out_path), "messages": rec.n_messages, "topics": sorted(rec.messages),
+            "authenticated": rec.authenticated}
 
 
 # ------------------------------------------------------------------ process
@@ -778,39 +1079,70 @@ def recording_path(out: str | Path, rig: str) -> Path:
 def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[str] | None = None,
            listen: list[str] | None = None, metadata: dict | None = None,
            flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False, stop=None,
-           queue: int = 1 << 18, zenoh_mode: str = "peer") -> Path:
+           queue: int = QUEUE_SAMPLES, zenoh_mode: str = "peer", run_id: bytes | None = None,
+           heartbeat_period: float = HEARTBEAT_PERIOD_S) -> Path:
     """Subscribe to ``spinehil/<rig>/**`` and record until ``stop()`` is true (or SIGTERM/SIGINT
-    when run as the process).
+    when run as the process); publish the recorder's heartbeat (:class:`Heartbeat`) on
+    :func:`heartbeat_key` meanwhile.
 
-    Samples queue in Zenoh's own FIFO (``queue`` samples, no Python in the network
-    thread, so a busy interpreter does not stall the transport); the loop drains it
-    every millisecond, stamps ``log_time`` when it takes a sample and flushes on time."""
+    Samples queue in Zenoh's own ring buffer (``queue`` samples, no Python in the network
+    thread, so a busy interpreter does not stall the transport; when it is full the oldest
+    sample is dropped, so the recorder stays at most ``queue`` samples behind and the
+    sequence gaps count what it lost). The loop wakes every millisecond: it drains the queue,
+    stamps ``log_time`` when it takes a sample, measures the lag (:class:`LagMonitor`),
+    flushes on time and beats. ``run_id``: the run's id (the metadata's ``run_id``, messages
+    of another run counted bad, the heartbeat's run id); None: every run id is recorded and
+    the metadata say ``unknown``."""
     import zenoh
 
+    if queue < 1:
+        raise InputError(f"queue {queue}: must be at least 1 sample")
     path = recording_path(out, rig)
     meta = {"rig": rig, **(metadata or {})}
-    from spinehil.hil.realtime import zenoh_config
-    with zenoh.open(zenoh_config(listen, connect, zenoh_mode)) as session:
-        rec = Recorder(path, meta, key=key, flush_interval=flush_interval, fsync=fsync)
-        sub = session.declare_subscriber(f"spinehil/{rig}/**", zenoh.handlers.FifoChannel(queue))
-        token = session.liveliness().declare_token(f"{keys(rig)['alive']}/recorder")
+    heart = Heartbeat(heartbeat_codec(key, run_id), heartbeat_period)
+    with session(listen, connect, zenoh_mode, key) as sess:
+        rec = Recorder(path, meta, key=key, run_id=run_id, flush_interval=flush_interval, fsync=fsync,
+                       queue_bound=queue)
+        sub = sess.declare_subscriber(f"spinehil/{rig}/**", zenoh.handlers.RingChannel(queue))
+        beat_pub = sess.declare_publisher(heartbeat_key(rig), congestion_control=zenoh.CongestionControl.DROP)
+        token = sess.liveliness().declare_token(f"{keys(rig)['alive']}/recorder")
+
+        def beat(now: float) -> None:
+            if heart.due(now):
+                beat_pub.put(heart.beat(now))
 
         def drain(budget: float) -> None:
             t_end = time.monotonic() + budget
-            while (sample := sub.try_recv()) is not None:
+            n, empty = 0, False
+            while True:
+                sample = sub.try_recv()
+                if sample is None:
+                    empty = True
+                    break
                 rec.write(str(sample.key_expr), bytes(sample.payload), time.time_ns())
-                if rec.count % 64 == 0 and time.monotonic() > t_end:
-                    break           # a backlog: let the flush below run on time
+                n += 1
+                if n % 32 == 0:
+                    now = time.monotonic()
+                    beat(now)
+                    if now > t_end:
+                        break       # a backlog: let the flush and the heartbeat run on time
+            rec.lag.drained(n, empty)
         print(f"recording {path}", flush=True)
         try:
             while not (stop and stop()):
+                now = time.monotonic()
+                rec.lag.loop(now)
+                beat(now)
                 drain(0.25 * flush_interval)
                 rec.flush_if_due()
-                time.sleep(0.005)      # ~25 samples a drain; the flush stays within flush_interval
+                now = time.monotonic()
+                beat(now)
+                time.sleep(min(1e-3, max(0.0, heart.next - now)))
         finally:
             drain(float("inf"))
             rec.close()
             sub.undeclare()
+            beat_pub.undeclare()
             token.undeclare()
     print(f"recorded {rec.count} messages to {path}", flush=True)
     return path
@@ -833,13 +1165,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rig", default="sim")
     r.add_argument("--out", default="recordings", help="folder (file <rig>_<UTC time>.mcap) or a .mcap path")
     r.add_argument("--key-file", help="run key file (its bytes); recorded as a fingerprint only")
-    r.add_argument("--connect", nargs="*", default=["tcp/127.0.0.1:7447"], help="Zenoh endpoints to connect to")
+    r.add_argument("--run-id", help="the run's id (16 hex digits, as the other processes get it); without it every "
+                                    "run id is recorded and the metadata say run_id unknown")
+    r.add_argument("--connect", nargs="*", default=[f"tcp/127.0.0.1:{DEFAULT_PORT}"],
+                   help="Zenoh endpoints to connect to")
     r.add_argument("--listen", nargs="*", default=[], help="Zenoh endpoints to listen on")
     r.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
                    help="peer (default) or client: through the router given by --connect")
     r.add_argument("--meta", action="append", default=[], help="run metadata KEY=VALUE (protocol, mode, model, ...)")
     r.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, help="[s], at most 0.1")
     r.add_argument("--fsync", action="store_true", help="fsync on every flush (power-loss safe)")
+    r.add_argument("--queue", type=int, default=QUEUE_SAMPLES,
+                   help="samples the recorder may fall behind; beyond, the oldest are dropped (and counted)")
     for name, hlp in (("info", "summary of a recording"), ("csv", "export channel CSV files"),
                       ("foxglove", "JSON-encoded MCAP copy for Foxglove"),
                       ("repair", "complete copy (footer, indexes) of a recording cut off by a kill")):
@@ -849,6 +1186,10 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("output")
         if name != "repair":
             p.add_argument("--key-file", help="run key file (its bytes) to authenticate the messages")
+            p.add_argument("--run-id", help="the run's id (16 hex digits) where the recording's metadata lack it")
+        if name in ("csv", "foxglove"):
+            p.add_argument("--allow-unauthenticated", action="store_true",
+                           help="without --key-file: export the unauthenticated messages anyway (marked so)")
         if name == "csv":
             p.add_argument("--rig")
     return ap
@@ -860,7 +1201,9 @@ def main(argv: list[str] | None = None) -> int:
         argv = ["record"] + argv
     args = build_parser().parse_args(argv)
     try:
-        key = read_key_file(getattr(args, "key_file", None))
+        key = read_key(getattr(args, "key_file", None))
+        run_id = parse_run_id(args.run_id) if getattr(args, "run_id", None) else None
+        allow = getattr(args, "allow_unauthenticated", False)
         if args.cmd == "record":
             stop = {"now": False}
 
@@ -869,19 +1212,27 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, _stop)
             signal.signal(signal.SIGINT, _stop)
             record(args.rig, args.out, key if args.key_file else None, args.connect, args.listen, _parse_meta(args.meta),
-                   args.flush_interval, args.fsync, stop=lambda: stop["now"], zenoh_mode=args.zenoh_mode)
+                   args.flush_interval, args.fsync, stop=lambda: stop["now"], queue=args.queue,
+                   zenoh_mode=args.zenoh_mode, run_id=run_id)
         elif args.cmd == "info":
-            rec = read_recording(args.recording, key)
+            rec = read_recording(args.recording, key, run_id)
             print(json.dumps({"path": rec.path, "complete": rec.complete, "damage": rec.damage,
-                              "trailing_bytes": rec.trailing_bytes, "metadata": rec.metadata,
+                              "trailing_bytes": rec.trailing_bytes,
+                              "authenticated": rec.authenticated,
+                              **({} if rec.authenticated else {"authentication": "none: read without the run key, "
+                                                               "every message unauthenticated (give --key-file)"}),
+                              "run_id": rec.run_id or UNKNOWN_RUN, "run_ids": rec.run_ids,
+                              "recorder_lag": rec.lag, "metadata": rec.metadata,
                               "messages": {t: len(m) for t, m in rec.messages.items()},
                               "skipped": rec.skipped, "reasons": rec.reasons}, indent=2))
         elif args.cmd == "csv":
-            print(json.dumps(export_csv(args.recording, args.output, key, rig=args.rig), indent=2))
+            print(json.dumps(export_csv(args.recording, args.output, key, rig=args.rig, allow_unauthenticated=allow,
+                                        run_id=run_id), indent=2))
         elif args.cmd == "repair":
             print(json.dumps(repair(args.recording, args.output), indent=2))
         else:
-            print(json.dumps(export_foxglove(args.recording, args.output, key), indent=2))
+            print(json.dumps(export_foxglove(args.recording, args.output, key, allow_unauthenticated=allow,
+                                             run_id=run_id), indent=2))
     except SpinehilError as exc:
         print(f"spinehil.hil.recorder: error: {exc}", file=sys.stderr)
         return 2

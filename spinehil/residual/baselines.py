@@ -4,9 +4,9 @@
   of each actuator present): the pressure p_i from the measured valve voltage
   u_i and stroke s_i (eq. 4.21 integrated open loop from the first measured
   pressure), and the force Q_i = g(s_i, p_i) (eq. 4.28) from the measured
-  stroke and pressure. DECISION: the force is predicted from the *measured*
-  pressure so that an effect on the gas side (valve, delay, supply) and one
-  on the force side (sensor, hysteresis, drift) show in different channels.
+  stroke and pressure. The force is predicted from the *measured* pressure so
+  that an effect on the gas side (valve, delay, supply) and one on the force
+  side (sensor, hysteresis, drift) show in different channels.
 - ``vertebra`` (thesis chapter 2, :class:`~vertebra_model.model.Segment`): the
   load on C5 from the measured pose, statics: W = -wrench of the tissues at
   the pose (about the K5 origin, K6 axes). Pose channels: displacement of C5
@@ -195,10 +195,9 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
     from spinehil.core.spatial import bryant_matrix
     from vertebra_model.statics import solve_equilibrium
     seg = Segment(facets=facets)
-    # DECISION: the prediction sees the raw pose, so that its noise stays white in the
-    # residual (the noise level is estimated as if it were; a smoothed pose gives coloured
-    # noise, which the search then "explains"). Through the segment's stiffness (up to
-    # ~1 kN/mm axially) each micrometre of pose noise is ~1 N of predicted-wrench noise.
+    # The prediction sees the raw pose, so that its noise stays white in the residual (the
+    # noise level is estimated as if it were; a smoothed pose gives coloured noise, which the
+    # search then "explains"); docs/residual.md, "Errors in variables".
     d = np.stack([data[c] for c in POSE], axis=1)
     r0 = seg.params.r_K6_K5
     def wrench(dk):
@@ -229,7 +228,6 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
 def _platform(data: Dataset) -> Baseline:
     from platform_ctrl import kinetostatics as ks
     from platform_ctrl.geometry import load_platform
-    from spinehil.hil.nodes import G
     g = load_platform()
     s = np.stack([data[f"s{i}"] for i in range(1, 7)], axis=1)
     Q = np.stack([data[f"Q{i}"] for i in range(1, 7)], axis=1)
@@ -238,10 +236,7 @@ def _platform(data: Dataset) -> Baseline:
     R, p = np.eye(3), g.p_EE0.copy()
     for k in range(len(s)):
         R, p, _ = ks.forward_kinematics(g, g.rho_mid + s[k], R, p)
-        W[k] = ks.wrench_of_leg_forces(g, R, p, Q[k])
-        r = R @ (g.com_P - np.array([0.0, 0.0, g.h_EE]))
-        wt = g.mass * G
-        W[k] -= np.array([0.0, 0.0, wt, r[1] * wt, -r[0] * wt, 0.0])
+        W[k] = ks.wrench_of_leg_forces(g, R, p, Q[k]) - g.weight_wrench(R, p)
         pose[k] = ks.pose_vector(R, p)
     pose[:, :3] -= g.p_EE0
     outs, sig = {}, {"t": data.t}

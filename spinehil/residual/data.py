@@ -4,7 +4,10 @@ Formats (``load``):
 
 - a channel CSV (:mod:`spinehil.core.channels`: a header of ``name [unit]``);
 - a recording of this project (``.mcap``; the run key ``run.key`` beside it,
-  or ``key_file``), exported through :func:`spinehil.hil.recorder.export_csv`;
+  or ``key_file``), exported through :func:`spinehil.hil.recorder.export_csv`.
+  Without a run key its data are unauthenticated and refused (an InputError
+  saying so) unless ``allow_unauthenticated``; then the data's ``source`` (the
+  report's ``data``) says ``UNAUTHENTICATED``;
 - a MATLAB ``.mat`` file (the thesis's rig recorded with dSPACE/Simulink):
   either one variable per channel plus a string variable ``units`` holding
   the CSV header (``"t [s],u1 [V],..."``), or a matrix ``data`` (samples x
@@ -58,30 +61,57 @@ class Dataset:
         return self.ch[name]
 
 
-def load(path: str | Path, key_file: str | Path | None = None) -> Channels:
-    """Read DATA (CSV, MCAP recording or MATLAB .mat) into SI channels."""
+UNAUTHENTICATED = "UNAUTHENTICATED: a recording read without its run key"
+
+
+@dataclass(frozen=True)
+class RecordingKey:
+    """How to authenticate a recording: its run key file (None: ``run.key`` beside it) and
+    whether to accept its data unauthenticated when there is no key (``spinehil residual
+    --allow-unauthenticated``). :func:`load` takes it where it takes a key file."""
+
+    key_file: str | Path | None = None
+    allow_unauthenticated: bool = False
+
+
+def load(path: str | Path, key_file: str | Path | RecordingKey | None = None,
+         allow_unauthenticated: bool = False) -> Channels:
+    """Read DATA (CSV, MCAP recording or MATLAB .mat) into SI channels. ``key_file``,
+    ``allow_unauthenticated``: a recording's run key and whether to accept it without one
+    (or both as a :class:`RecordingKey`)."""
+    if isinstance(key_file, RecordingKey):
+        key_file, allow_unauthenticated = key_file.key_file, key_file.allow_unauthenticated or allow_unauthenticated
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix == ".mcap":
-        return _load_recording(path, key_file)
+        return _load_recording(path, key_file, allow_unauthenticated)
     if suffix == ".mat":
         return _load_mat(path)
     return read_csv(path)
 
 
-def _load_recording(path: Path, key_file) -> Channels:
+def _load_recording(path: Path, key_file, allow_unauthenticated: bool = False) -> Channels:
     import tempfile
 
-    from spinehil.hil.recorder import export_csv, read_key_file
+    from spinehil.hil.recorder import export_csv
+    from spinehil.hil.transport import read_key
     kf = Path(key_file) if key_file else path.parent / "run.key"
-    key = read_key_file(kf) if kf.exists() else b""
+    if key_file and not kf.exists():
+        raise InputError(f"{path}: run key file {kf} does not exist")
+    key = read_key(kf) if kf.exists() else b""
+    if not key and not allow_unauthenticated:
+        raise InputError(f"{path}: no run key (no --key-file, no run.key beside it): its messages would be "
+                         f"unauthenticated (any publisher on the network could have written them) and the "
+                         f"analysis refuses them. Give the run key (--key-file RUN_KEY), or accept unauthenticated "
+                         f"data explicitly (--allow-unauthenticated; allow_unauthenticated=True), which the report "
+                         f"then says")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "measured.csv"
-        export_csv(path, out, key)
+        summary = export_csv(path, out, key, allow_unauthenticated=allow_unauthenticated)
         ch = read_csv(out)
-    ch.source = str(path)
+    ch.source = str(path) if summary["authenticated"] else f"{path} [{UNAUTHENTICATED}]"
     return ch
 
 

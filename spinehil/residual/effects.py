@@ -22,9 +22,9 @@ Effects (name: features; hyper-parameters; channels):
 - ``valve_dynamics``: higher-order valve dynamics: the valve input through a
   second-order low-pass (natural frequency f, damping 0.7), re-simulated;
   f [Hz]; actuator pressure.
-- ``supply_variation``: the filling branch (eq. 4.17) scaled by the measured
-  supply pressure over the one the valve tables were identified at (needs a
-  ``psup`` channel); p_ref [Pa]; actuator pressure.
+- ``supply_variation``: a rising pressure rate (eqs. 4.17/4.20: air from the
+  supply) scaled by the measured supply pressure over the one the valve tables
+  were identified at (needs a ``psup`` channel); p_ref [Pa]; actuator pressure.
 - ``hysteresis``: a Dahl (rate-independent) state of x with memory width w:
   dz/dx = (1 - z sign(dx)) / w, z in [-1, 1]; w [m or rad]; force, moment.
 - ``coulomb_friction``: tanh(v / v0); v0 [m/s or rad/s]; force, moment.
@@ -247,7 +247,7 @@ def applicable(effect: Effect, group: str, kind: str, ctx: dict) -> bool:
 
 
 def input_transform(name: str, h, u: np.ndarray, dt: float, channels: dict) -> tuple[np.ndarray, np.ndarray | None]:
-    """An input effect on the valve voltage u [V]: (u', filling-branch gain or None)."""
+    """An input effect on the valve voltage u [V]: (u', the gain of a rising rate or None)."""
     if name == "transport_delay":
         return delayed(u, dt, float(h)), None
     if name == "valve_dynamics":

@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl import IDENTIFIED_DIR
-from platform_ctrl.actuator_model import GAMMA, S_SCALE_M, ActuatorModel, grid_cell
+from platform_ctrl.actuator_model import EITHER, GAMMA, S_SCALE_M, ActuatorModel, grid_cell, valve_rate
 from platform_ctrl.control_kernels import _horner
 from spinehil.core.errors import InputError, SolverError
 
@@ -57,12 +57,11 @@ VERTEBRA_EFFECTS = {
     "coulomb": {"M_c_Nm": 0.08, "omega0_rad_s": 0.01},
     "sensor_gain": {"gain": 1.05, "offset_N": 0.3, "offset_Nm": 0.02},
 }
-# DECISION: the recorded valve voltage is the command (no sensor noise). The vertebra's
-# pose is the HIL rig's, from its stroke sensors through forward kinematics: a 16-bit
-# converter over the +-20 mm stroke resolves 0.6 um (0.18 um rms quantisation), and a
-# 100 Hz record averages ten 1 kHz samples: 0.2 um and 0.0002 deg rms. At 5x that the
-# segment's stiffness (~1 kN/mm) turns the pose noise into ~1 N of predicted-force noise
-# and its nonlinearity into a bias that mimics an effect (docs/residual.md).
+# Sensor noise, 1 sigma. The recorded valve voltage is the command itself (no noise). The
+# vertebra's pose noise is the HIL rig's pose resolution (its strokes through forward
+# kinematics, averaged to 100 Hz); more would turn the segment's stiffness and nonlinearity
+# into predicted-force noise and a bias that mimics an effect (docs/residual.md, "Errors in
+# variables": the noise levels and why).
 ACTUATOR_NOISE = {"p": 200.0, "s": 1e-5, "Q": 0.5, "u": 0.0}             # Pa, m, N, V (1 sigma)
 VERTEBRA_NOISE = {"force": 0.2, "moment": 0.005, "length": 2e-7, "angle": math.radians(0.0002)}
 
@@ -122,15 +121,11 @@ def multisine(t: np.ndarray, freqs_Hz, amps, phases) -> tuple[np.ndarray, np.nda
 
 
 @njit(cache=True)
-def _f1(ug, k, l, u, p):
-    """ActuatorModel.f1 on its tables: eq. 4.17 if k2 (k1 + k3 - p) > 0, else eq. 4.20 [Pa/s]."""
-    k1 = np.interp(u, ug, k[0])
-    k2 = np.interp(u, ug, k[1])
-    k3 = np.interp(u, ug, k[2])
-    inc = k2 * (k1 + k3 - p)
-    if inc > 0.0:
-        return inc
-    return np.interp(u, ug, l[1]) * (np.interp(u, ug, l[2]) - p)
+def _f1(ug, k, l, u, p, fill_gain):
+    """ActuatorModel.f1 on its tables at voltage u [V], pressure p [Pa]: eqs. 4.17/4.20
+    (:func:`~platform_ctrl.actuator_model.valve_rate`), a rising rate scaled by fill_gain [Pa/s]."""
+    return valve_rate(np.interp(u, ug, k[0]), np.interp(u, ug, k[1]), np.interp(u, ug, k[2]),
+                      np.interp(u, ug, l[1]), np.interp(u, ug, l[2]), p, EITHER, fill_gain)
 
 
 @njit(cache=True)
@@ -176,9 +171,10 @@ def _simulate_actuator(n_sub, h, s_sub, sdot_sub, p_target, u_extra, noise_p, p0
                 u_v = y
             else:
                 u_v = u_in
-            r = _f1(ug, k, l, u_v, p)
-            if r > 0.0 and supply_amp != 0.0:
-                r *= 1.0 + supply_amp * math.sin(2.0 * math.pi * j * h / supply_period)
+            supply = 1.0                  # the supply's factor on a rising rate
+            if supply_amp != 0.0:
+                supply += supply_amp * math.sin(2.0 * math.pi * j * h / supply_period)
+            r = _f1(ug, k, l, u_v, p, supply)
             sj, vj = s_sub[j], sdot_sub[j]
             x = sj / S_SCALE_M
             f2 = GAMMA * p / (V0 + _horner(vol_c, x)) * _horner(dVds_c, x)
@@ -644,7 +640,6 @@ def platform_data(effects=(), duration_s: float = 60.0, seed: int = 0, noise: bo
     (:data:`PLATFORM_NOISE`). Returns (channels, truth)."""
     from platform_ctrl import kinetostatics as ks
     from platform_ctrl.geometry import load_platform
-    from spinehil.hil.nodes import G
     fx = parse_effects(effects, PLATFORM_EFFECTS)
     g = load_platform()
     dt = 0.01
@@ -660,12 +655,10 @@ def platform_data(effects=(), duration_s: float = 60.0, seed: int = 0, noise: bo
     S = np.empty((n, 6))
     Q = np.empty((n, 6))
     W = np.empty((n, 6))
-    wt = g.mass * G
     for k in range(n):
         R, p = ks.pose_matrix(np.r_[g.p_EE0 + pose[k, :3], pose[k, 3:]])
         S[k] = ks.inverse_kinematics(g, R, p) - g.rho_mid
-        r = R @ (g.com_P - np.array([0.0, 0.0, g.h_EE]))
-        w_weight = np.array([0.0, 0.0, wt, r[1] * wt, -r[0] * wt, 0.0])
+        w_weight = g.weight_wrench(R, p)
         Q0 = ks.leg_forces(g, R, p, w_weight)
         Q[k] = Q0 + 120.0 * np.sin(2 * math.pi * (0.07 + 0.05 * np.arange(6)) * t[k] + np.arange(6))
         W[k] = ks.wrench_of_leg_forces(g, R, p, Q[k]) - w_weight

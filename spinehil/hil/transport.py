@@ -1,0 +1,124 @@
+"""The HIL's transport: the one Zenoh configuration, sessions, the router, and the run key file.
+
+Every process opens one session (:func:`session`) from one configuration
+(:func:`zenoh_config`), as zenoh-python's examples do, and declares its subscribers,
+publishers and liveliness token on it. Peer mode by default, multicast scouting off: the
+supervisor listens on ``tcp/127.0.0.1:DEFAULT_PORT`` and every other process connects to
+it; across hosts each process is given endpoints, or every process runs in client mode
+through a router (:func:`route`; docs/interfaces.md, Transport).
+
+The run key (docs/interfaces.md, Run token) is a file of random bytes, mode 0600
+(:func:`new_key_file`); every process reads it with :func:`read_key`. It authenticates twice:
+every payload carries an HMAC tag of it (:mod:`spinehil.hil.messages`), and every Zenoh session
+of the run authenticates to its peers with a user name and password derived from it
+(:func:`zenoh_credentials`, Zenoh's ``usrpwd`` transport authentication, a challenge-response:
+the password never crosses the wire). A process without the key cannot open a session with the
+run's processes at all, so it can neither publish, nor declare a liveliness token, nor flood a
+stream; a run without a key has neither check.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import hmac
+import json
+import os
+import signal
+import tempfile
+import threading
+from pathlib import Path
+
+from spinehil.core.errors import InputError
+
+DEFAULT_PORT = 7447
+ZENOH_MODES = ("peer", "client", "router")
+
+
+ZENOH_USER = "spinehil"
+
+
+def zenoh_credentials(key: bytes) -> tuple[str, str]:
+    """(user, password) of the run's Zenoh sessions: the password is HMAC-SHA256(key,
+    "spinehil zenoh usrpwd"), 32 hex digits, so every holder of the key derives the same."""
+    return ZENOH_USER, hmac.new(key, b"spinehil zenoh usrpwd", hashlib.sha256).hexdigest()[:32]
+
+
+def _dictionary_file(user: str, password: str) -> str:
+    """A ``user:password`` file (mode 0600, removed at exit): Zenoh checks its peers against it."""
+    fd, path = tempfile.mkstemp(prefix="spinehil-zenoh-", suffix=".txt")
+    os.write(fd, f"{user}:{password}\n".encode())
+    os.close(fd)
+    atexit.register(lambda: os.path.exists(path) and os.remove(path))
+    return path
+
+
+def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
+                 key: bytes = b""):
+    """A Zenoh configuration, multicast scouting off: ``mode`` peer (the default: every
+    process meshes with the ones it connects to), client (through a router: it connects,
+    listens on nothing) or router (a :func:`route` process; docs/interfaces.md).
+    ``listen``, ``connect``: endpoints such as ``tcp/127.0.0.1:7447``. ``key``: the run key;
+    given, the session authenticates to its peers and accepts only peers that do
+    (:func:`zenoh_credentials`)."""
+    import zenoh
+    if mode not in ZENOH_MODES:
+        raise InputError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
+    if mode == "client" and not connect:
+        raise InputError("zenoh mode client: give the router's endpoint (--connect tcp/HOST:PORT)")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen and mode != "client":
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if key:
+        user, password = zenoh_credentials(key)
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(
+            {"user": user, "password": password, "dictionary_file": _dictionary_file(user, password)}))
+    return conf
+
+
+def session(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
+            key: bytes = b""):
+    """The process's Zenoh session (:func:`zenoh_config`); a peer given no endpoint to listen on
+    listens on a free loopback port."""
+    import zenoh
+    if mode == "peer" and not listen:
+        listen = ["tcp/127.0.0.1:0"]
+    return zenoh.open(zenoh_config(listen, connect, mode, key))
+
+
+def route(listen: list[str], connect: list[str] | None = None, key: bytes = b"") -> int:
+    """A Zenoh router in this process until SIGTERM/SIGINT: the hub that client-mode processes
+    on other hosts connect to (``python -m spinehil.hil.realtime router --listen tcp/0.0.0.0:7447``);
+    ``connect``: other routers (one per site). It routes every key; it runs no node."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    with session(listen, connect, "router", key) as s:
+        print(json.dumps({"router": str(s.zid()), "listen": listen, "connect": connect or []}), flush=True)
+        stop.wait()
+    return 0
+
+
+def new_key_file(path: str | Path) -> bytes:
+    """Write a fresh run key (32 hexadecimal characters) to ``path``, readable by its owner
+    only (mode 0600), and return it."""
+    key = os.urandom(16).hex().encode()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.write(fd, key)
+    os.close(fd)
+    return key
+
+
+def read_key(path: str | Path | None) -> bytes:
+    """The run key: the file's bytes without surrounding whitespace; no file given -> b""
+    (no authentication). InputError when the file cannot be read."""
+    if not path:
+        return b""
+    try:
+        return Path(path).read_bytes().strip()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the run key: {exc}") from None

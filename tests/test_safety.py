@@ -1,0 +1,203 @@
+"""Safety and security of the rig (docs/interfaces.md, "Safety"): replay within and across runs,
+floods, the rig's own hold, e-stops, stalled processes, the run's outcome and Zenoh's transport
+authentication. Each test fails without the mechanism it names."""
+
+import time
+
+import numpy as np
+import pytest
+
+from platform_ctrl import kinetostatics as ks
+from platform_ctrl.geometry import load_platform
+from spinehil.hil.assembly import build
+from spinehil.hil.lockstep import Lockstep
+from spinehil.hil.messages import Codec, Inbox, new_run_id
+from spinehil.hil.protocol import load_protocol
+
+KEY = b"safety-run-key"
+G = load_platform()
+HOLD_S = 0.020          # safe hold within 20 ms of the fault
+HOLD_N = 5.0            # the specimen wrench within 5 N of its value at the fault ...
+HOLD_FOR_S = 10.0       # ... for at least 10 s
+
+
+def _run(mode="wrench", protocol="demo_wrench", run_id=None, **kw):
+    ls = Lockstep(build(mode, load_protocol(protocol), key=KEY, run_id=run_id or new_run_id(), **kw))
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    return ls
+
+
+def _tcp_force(ls) -> np.ndarray:
+    """The wrench the legs put on the specimen now (the truth plant's leg forces) [N, Nm]."""
+    R, p = ks.pose_matrix(ls.ctrl.pose)
+    return ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q)
+
+
+class Silent:
+    """A process that has died: it takes in its streams and publishes nothing."""
+
+    inputs, outputs, wake = ("sensors", "wrench", "state"), (), ()
+
+    def on_sensors(self, payload, now):
+        return []
+
+    on_wrench = on_state = on_sensors
+
+
+def test_replayed_supervisor_state_is_rejected_and_cannot_reverse_the_load():
+    ls = _run()
+    captured = []
+    ls.bus.taps.append(lambda st, payload, now: captured.append(payload) if st == "state" else None)
+    ls.run(1.0)                                      # demo_wrench: Fx 0 -> -40 N from 1 s on
+    early = list(captured)
+    ls.run(6.0)
+    load = ls.ctrl.protocol_load.copy()
+    before = ls.ctrl.inbox.rejected
+    for payload in early * 3:                        # the first second's state, re-published
+        ls.ctrl.on_state(payload, ls.now)
+    assert ls.ctrl.inbox.rejected - before == 3 * len(early)
+    assert np.array_equal(ls.ctrl.protocol_load, load)
+    ls.run(1.0)
+    assert ls.ctrl.guard.reason is None
+    assert _tcp_force(ls)[0] - G.weight_wrench(np.eye(3))[0] == pytest.approx(load[0], abs=2.0)
+
+
+def test_a_message_of_an_older_run_with_the_same_key_is_rejected_and_the_genuine_stream_goes_on():
+    old = Codec(KEY, new_run_id(), "controller")
+    ls = _run()
+    ls.run(2.0)
+    accepted = ls.rig.inbox.accepted
+    forged = old.encode("valves", 10 ** 6, ls.now, {"u": np.full(6, 9.0)})
+    for _ in range(8):
+        ls.rig.on_valves(forged, ls.now)
+    ls.run(1.0)
+    assert ls.rig.inbox.rejected == 8
+    assert any("another run" in r for r in ls.rig.inbox.reasons)
+    assert ls.rig.inbox.accepted - accepted == pytest.approx(1000, abs=2)   # every genuine command
+    assert ls.ctrl.guard.reason is None and ls.rig.hold is None
+
+
+def test_a_flood_does_not_push_the_genuine_message_out_and_every_payload_is_counted():
+    codec = Codec(KEY, new_run_id(), "controller")
+    inbox = Inbox(codec)
+    genuine = codec.encode("valves", 5, 0.0, {"u": np.full(6, 5.0)})
+    forged = Codec(b"wrong key", codec.run_id, "controller").encode("valves", 6, 0.0, {"u": np.full(6, 9.0)})
+    rng = np.random.default_rng(1)
+    garbage = [rng.bytes(112) for _ in range(500)]
+    old = codec.encode("valves", 4, 0.0, {"u": np.full(6, 4.0)})
+    chosen, superseded = inbox.newest([old, genuine] + [forged] * 500 + garbage, "valves")
+    assert chosen == genuine and superseded == 1
+    assert inbox.rejected == 1000
+    assert inbox.take(chosen, "valves") is not None and inbox.take(old, "valves") is None
+
+
+@pytest.mark.parametrize("mode,protocol", [("wrench", "demo_wrench"), ("virtual", "pure_moment_flexext")])
+def test_losing_the_controller_leaves_the_rig_holding_the_specimen_wrench(mode, protocol):
+    """The controller dies mid-run: the rig holds within 20 ms, and the wrench on the specimen
+    (the shaft's; the virtual specimen's at the platform's pose) stays within 5 N and 0.5 Nm
+    of its value at the fault for 10 s."""
+    ls = _run(mode, protocol)
+    ls.run(4.0)                                    # demo_wrench at -40 N; flexion ramp under way
+    assert ls.ctrl.guard.reason is None
+    R, p = ls.rig.rig.pose()
+    w0 = ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q)
+    ls.swap("controller", Silent())                # SIGKILL: nothing more from the controller
+    t_fault = ls.now
+    worst = np.zeros(6)
+    for _ in range(int(HOLD_FOR_S / ls.dt)):
+        ls.tick()
+        R, p = ls.rig.rig.pose()
+        worst = np.maximum(worst, np.abs(ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q) - w0))
+    assert ls.rig.hold is not None and ls.rig.t_hold - t_fault <= HOLD_S
+    assert worst[:3].max() <= HOLD_N, worst
+    assert worst[3:].max() <= 0.1 * HOLD_N, worst
+    assert ls.sup.state == "safe"                  # the rig's event and the missing status tell it
+
+
+def test_the_rigs_estop_and_safe_flag_reach_the_supervisor_and_the_controller():
+    ls = _run()
+    ls.run(2.0)
+    ls.rig.estop()
+    ls.run(0.01)
+    assert ls.rig.hold == "e-stop"
+    assert ls.sup.state == "safe" and "e-stop from the rig" in ls.sup.reason
+    assert "rig is in its safe hold" in ls.ctrl.guard.reason
+
+
+def test_a_stalled_supervisor_brings_the_controller_to_its_hold_within_20_ms():
+    ls = _run()
+    ls.run(2.0)
+    ls.parts["supervisor"].period = None           # SIGSTOP: the supervisor publishes nothing more
+    t_fault = ls.now
+    ls.run(0.05)
+    ev = ls.ctrl.guard.events
+    assert ev and "state stream missed" in ev[0][1]
+    assert ev[0][0] - t_fault <= HOLD_S
+
+
+def test_a_process_whose_heartbeat_stops_sends_the_supervisor_safe():
+    ls = _run()
+    rec = Codec(KEY, ls.sup.codec.run_id, "recorder")
+    for k in range(500):                           # the recorder's heartbeat every 2 ms ...
+        if k % 2 == 0:
+            ls.sup.on_heartbeat(rec.encode("heartbeat", k // 2, ls.now, {"period": [0.002]}), ls.now)
+        ls.tick()
+    assert ls.sup.state == "running"
+    from spinehil.hil.nodes import RECORDER_HEARTBEAT_S
+    t_stop = ls.now                                # ... then it stalls
+    ls.run(RECORDER_HEARTBEAT_S + 0.05)
+    assert ls.sup.state == "safe" and "recorder stalled" in ls.sup.reason
+    assert ls.sup.events[-1][0] - t_stop <= RECORDER_HEARTBEAT_S + 0.004
+
+
+def test_a_stalled_model_heartbeat_sends_the_supervisor_safe_within_the_deadline():
+    ls = _run()
+    mod = Codec(KEY, ls.sup.codec.run_id, "model")
+    for k in range(500):
+        if k % 2 == 0:
+            ls.sup.on_heartbeat(mod.encode("heartbeat", k // 2, ls.now, {"period": [0.002]}), ls.now)
+        ls.tick()
+    t_stop = ls.now
+    ls.run(0.1)
+    assert ls.sup.state == "safe" and "model stalled" in ls.sup.reason
+    # the supervisor's watch is the backstop (the controller's wrench deadline comes first)
+    assert ls.sup.events[-1][0] - t_stop <= ls.sup.heartbeat_deadline + 0.004
+
+
+def test_the_outcome_is_safe_when_a_process_died_or_the_supervisor_went_safe():
+    from spinehil.hil.launcher import outcome
+    done = {"processes": {"supervisor": {"state": "done"}}, "recording": "r.mcap", "died": {}}
+    assert outcome(done)["outcome"] == "done"
+    assert outcome({**done, "died": {"recorder": -9}})["outcome"] == "safe"
+    sup_safe = {**done, "processes": {"supervisor": {"state": "safe", "reason": "process controller stalled"}}}
+    o = outcome(sup_safe)
+    assert o["outcome"] == "safe" and "process controller stalled" in o["reasons"][0]
+    assert outcome({**done, "recording": None})["safe_state"]
+
+
+def test_a_session_without_the_run_key_cannot_reach_the_run():
+    """Zenoh's usrpwd authentication from the run key: a peer without the key neither delivers
+    a sample nor declares a liveliness token; one with it does."""
+
+    from spinehil.hil.launcher import free_port
+    from spinehil.hil.transport import session
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    run = session([ep], None, "peer", KEY)
+    got, tokens = [], []
+    run.declare_subscriber("spinehil/t/x", lambda s: got.append(bytes(s.payload)))
+    run.liveliness().declare_subscriber("spinehil/t/alive/**", lambda s: tokens.append(str(s.key_expr)))
+    outsider = session(None, [ep], "peer", b"")
+    wrong = session(None, [ep], "peer", b"another key")
+    member = session(None, [ep], "peer", KEY)
+    try:
+        time.sleep(1.0)
+        for s, name in ((outsider, "outsider"), (wrong, "wrong"), (member, "member")):
+            s.put("spinehil/t/x", name.encode())
+            s.liveliness().declare_token(f"spinehil/t/alive/{name}")
+        time.sleep(0.5)
+        assert got == [b"member"]
+        assert set(tokens) == {"spinehil/t/alive/member"}
+    finally:
+        for s in (outsider, wrong, member, run):
+            s.close()
