@@ -535,6 +535,7 @@ def test_the_kit_fails_a_broken_independent_rig_and_names_the_check(tmp_path, va
         assert {c for c in failed if not _timing(c)} == failing, log     # nothing else is wrong with it
 
 
+@pytest.mark.slow  # the kit's process path in the default suite: the project rig and the independent rig
 def test_the_project_model_conforms(tmp_path):
     _conforms(lambda i: _kit_against(tmp_path, "model", _project(tmp_path, "model", "--mode", "virtual"),
                                      name=f"model{i}"))

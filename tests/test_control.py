@@ -188,7 +188,7 @@ def test_guard_fast_path_agrees_with_the_limits_it_words(models):
 # slow: the gentler platform steps (dT0.5 runs the same path with the sharpest transitions, and
 # test_platform_steps_settle_fast the improved controller at dT2) and actuator_steps200 (both
 # controllers run it in test_improved_controller_beats_the_thesis_on_steps)
-SLOW_SCENARIOS = {"platform_steps_dT2", "platform_steps_dT6", "actuator_steps200"}
+SLOW_SCENARIOS = {"platform_steps_dT2", "platform_steps_dT6", "actuator_steps200", "platform_torque_dT2"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_SCENARIOS else n

@@ -526,6 +526,7 @@ def test_swapping_the_cylinder_model_for_the_hyperellipsoid_one_is_bumpless(tmp_
     assert np.array_equal(ls.ctrl.target, w) and ls.ctrl.inbox.rejected == 1
 
 
+@pytest.mark.slow  # the replay rig in the default suite: test_recorder's replay test; the handover: the model's
 def test_swapping_the_simulated_rig_for_a_replay_is_bumpless(tmp_path):
     """The rig process is replaced mid-run by a replay of a recording that takes over the
     sensor stream (takeover flag, its sample clock and sequence going on). The recording

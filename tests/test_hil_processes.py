@@ -25,7 +25,7 @@ def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--key-file", str(key), "--connect", ep]
     sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
-                  "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
+                  "--protocol", "demo_wrench", "--expect", "rig,controller,recorder", "--deadline-ms", "100"],
                  tmp_path / "supervisor.log")
     time.sleep(0.3)
     rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
@@ -85,7 +85,7 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     ep = f"tcp/127.0.0.1:{free_port()}"
     common = ["--key-file", str(key), "--connect", ep]
     sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
-                  "--protocol", "pure_moment_flexext", "--expect", "rig,controller,model",
+                  "--protocol", "pure_moment_flexext", "--expect", "rig,controller,model,recorder",
                   "--deadline-ms", "100"], tmp_path / "supervisor.log")
     time.sleep(0.3)
     procs = {"supervisor": sup,
@@ -177,7 +177,7 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
     common = ["--key-file", str(key), "--zenoh-mode", "client", "--connect", ep]
     time.sleep(0.5)
     sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
-                  "--expect", "rig,controller", "--deadline-ms", "100"], tmp_path / "supervisor.log")
+                  "--expect", "rig,controller,recorder", "--deadline-ms", "100"], tmp_path / "supervisor.log")
     rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
     ctrl = _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                   tmp_path / "controller.log")

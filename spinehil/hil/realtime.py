@@ -129,7 +129,7 @@ class Loop:
         push the next back), at most one per call."""
         if self.heart_codec is None or t < self.t_heart:
             return
-        self.t_heart = max(self.t_heart + HEARTBEAT_S, t - HEARTBEAT_S)
+        self.t_heart = max(self.t_heart + HEARTBEAT_S, t + 0.5 * HEARTBEAT_S)
         self.heart.put(self.heart_codec.encode("heartbeat", self.heart_seq, t, {"period": [HEARTBEAT_S]},
                                                flags=self.heart_flags))
         self.heart_seq += 1
