@@ -186,9 +186,10 @@ def test_guard_fast_path_agrees_with_the_limits_it_words(models):
 
 
 # slow: the gentler platform steps (dT0.5 runs the same path with the sharpest transitions, and
-# test_platform_steps_settle_fast the improved controller at dT2) and actuator_steps200 (both
-# controllers run it in test_improved_controller_beats_the_thesis_on_steps)
-SLOW_SCENARIOS = {"platform_steps_dT2", "platform_steps_dT6", "actuator_steps200", "platform_torque_dT2"}
+# test_platform_steps_settle_fast the improved controller at dT2), the torque steps (the same
+# platform path as dT0.5, on the moment axes) and actuator_steps200 (both controllers run it in
+# test_improved_controller_beats_the_thesis_on_steps)
+SLOW_SCENARIOS = {"platform_steps_dT2", "platform_steps_dT6", "platform_torque_dT2", "actuator_steps200"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_SCENARIOS else n

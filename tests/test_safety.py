@@ -159,7 +159,7 @@ def test_a_stalled_model_heartbeat_sends_the_supervisor_safe_within_the_deadline
             ls.sup.on_heartbeat(mod.encode("heartbeat", k // 2, ls.now, {"period": [0.002]}), ls.now)
         ls.tick()
     t_stop = ls.now
-    ls.run(0.1)
+    ls.run(ls.sup.heartbeat_deadline + 0.05)
     assert ls.sup.state == "safe" and "model stalled" in ls.sup.reason
     # the supervisor's watch is the backstop (the controller's wrench deadline comes first)
     assert ls.sup.events[-1][0] - t_stop <= ls.sup.heartbeat_deadline + 0.004

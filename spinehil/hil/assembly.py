@@ -22,7 +22,7 @@ from typing import Callable, Iterable
 
 from spinehil.core.errors import InputError
 from spinehil.hil.messages import MODES, NO_RUN, Codec
-from spinehil.hil.nodes import DEADLINE_S, ControllerNode, ModelNode, ReplayRigNode, RigNode, SupervisorNode
+from spinehil.hil.nodes import DEADLINE_S, HEARTBEAT_BACKSTOP_S, ControllerNode, ModelNode, ReplayRigNode, RigNode, SupervisorNode
 from spinehil.hil.specimens import ImplantSpecimen, free_slot, implant_of, share_axes_of, specimen_of
 
 ROLES = ("supervisor", "rig", "controller", "model")   # also the order a lockstep tick runs them in
@@ -132,10 +132,10 @@ def build(mode: str | None, protocol=None, *, facets: str = "cylinder", controll
 def _supervisor(protocol, codec: Codec, mode: str, deadline_s: float):
     if protocol is None:
         raise InputError("build: the supervisor needs a protocol")
-    # the supervisor's watches are the backstop: each stall is caught first by its consumer's
-    # deadline (the rig's valves, the controller's sensors, wrench and state), so they wait twice that
-    watch = max(0.05, 2 * deadline_s)
-    return lambda: SupervisorNode(protocol, codec, mode, status_deadline=watch, heartbeat_deadline=watch)
+    # the heartbeat watch is the backstop: each stall is caught first by its consumer's deadline
+    # (the rig's valves, the controller's sensors, wrench and state), so it waits HEARTBEAT_BACKSTOP_S
+    return lambda: SupervisorNode(protocol, codec, mode, status_deadline=max(0.05, 2 * deadline_s),
+                                  heartbeat_deadline=max(HEARTBEAT_BACKSTOP_S, 2 * deadline_s))
 
 
 def _rig(g, codec: Codec, mode: str, protocol, specimen, implant, effects, seed: int, replay, deadline_s: float):

@@ -64,6 +64,9 @@ SAFE_EVENTS = (1, 2, 3, 4, 6, 9)
 # loses nothing in a shorter pause, and a pause of its own moves nothing on the rig (on this
 # 2-core machine it paused 251 ms under load, docs/hil.md)
 RECORDER_HEARTBEAT_S = 1.0
+# The supervisor's heartbeat watch of the other processes: a backstop behind the consumers'
+# deadlines (a compiling process started beside a run starved another's heartbeat 200 ms here)
+HEARTBEAT_BACKSTOP_S = 1.0
 CLOCK_JUMP_S = 0.5        # a sensor sample time going back, or forward by more: a clock jump
 # Bumpless handover of the model stream: for HANDOVER_S after a takeover the
 # target moves by at most HANDOVER_STEP per message (1 N, 0.025 Nm).
