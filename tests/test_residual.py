@@ -58,13 +58,13 @@ def test_actuator_gain_parameters(tmp_path):
     assert c["gain_error"] == pytest.approx(0.04, abs=0.004) and c["offset"] == pytest.approx(6.0, abs=1.0)
 
 
-@pytest.mark.parametrize("effect, name", [
-    ("stiffening", "stiffening"),
-    ("creep", "creep"),
-    ("preload_dependence", "preload_dependence"),
-    ("viscous", "viscous_friction"),
-    ("coulomb", "coulomb_friction"),
-])
+# (injected effect, the name the analysis must give it) of the vertebra cases
+VERTEBRA_EFFECTS = [("stiffening", "stiffening"), ("creep", "creep"),
+                    ("preload_dependence", "preload_dependence"), ("viscous", "viscous_friction"),
+                    ("coulomb", "coulomb_friction")]
+
+
+@pytest.mark.parametrize("effect, name", VERTEBRA_EFFECTS)
 @pytest.mark.slow  # 30 s record in the default suite: tests/test_short_runs.py
 def test_vertebra_effect_is_found(tmp_path, effect, name):
     rep, _ = _analyse(tmp_path, "vertebra", [effect])

@@ -121,13 +121,7 @@ def test_actuator_effect_is_found_in_half_the_record(half_records, tmp_path, eff
     test_residual.test_actuator_effect_is_found(tmp_path, effect, param, truth_value, rel)
 
 
-@pytest.mark.parametrize("effect, name", [
-    ("stiffening", "stiffening"),
-    ("creep", "creep"),
-    ("preload_dependence", "preload_dependence"),
-    ("viscous", "viscous_friction"),
-    ("coulomb", "coulomb_friction"),
-])
+@pytest.mark.parametrize("effect, name", test_residual.VERTEBRA_EFFECTS)
 def test_vertebra_effect_is_found_in_half_the_record(half_records, tmp_path, effect, name):
     """test_residual.py::test_vertebra_effect_is_found."""
     test_residual.test_vertebra_effect_is_found(tmp_path, effect, name)
