@@ -147,7 +147,7 @@ def load_platform(name_or_path: str | Path = DEFAULT_SET, layout: str | None = N
                   overrides: Mapping[str, Any] | None = None) -> PlatformGeometry:
     """Load the platform parameter file (default ``hexaspine_2010``); SI units.
 
-    ``layout``: "text_3_4" or "table_3_5" (ARCHITECTURE.md item 4), default the
+    ``layout``: "text_3_4" or "table_3_5" (open point 4, docs/open_points.md), default the
     file's ``meta.layout``.
     """
     path = Path(name_or_path)

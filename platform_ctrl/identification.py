@@ -38,6 +38,7 @@ from platform_ctrl.actuator_model import S_SCALE_M, ActuatorModel, ForcePolynomi
 from platform_ctrl.signals import Measurement
 from spinehil.core.channels import read_csv, write_csv
 from spinehil.core.errors import InputError
+from spinehil.core.progress import bar
 
 
 # ------------------------------------------------------------------ protocols (Tables 4.1, 4.3)
@@ -161,7 +162,7 @@ def psf_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.0,
     ctl = pi or PressurePI(n)
     rec = _Record(len(strokes) * len(pressures_Pa) * steps, n)
     meas = bed.measure()
-    for j, s in enumerate(strokes):
+    for j, s in enumerate(bar(strokes, desc="p,s,F strokes", unit="stroke")):
         bed.set_stroke(s)
         for p_target in pressures_Pa:
             for _ in range(steps):
@@ -198,7 +199,7 @@ def voltage_step_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 
     bed = make_bed()
     n = _bed_size(bed)
     rec = _Record(sum(2 * len(us) * (n_hold + n_reset) for _, us in plan), n)
-    for j, (s, us) in enumerate(plan):
+    for j, (s, us) in enumerate(bar(plan, desc="voltage-step strokes", unit="stroke")):
         bed.set_stroke(s)
         for ref in (U_REF_RISE_V, U_REF_FALL_V):
             for u_step in us:

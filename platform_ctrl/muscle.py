@@ -27,7 +27,7 @@ Q = F_s - F_m.
 :func:`calibrate_to_thesis` fits A and p0 to the thesis's sources at once
 (Table 4.2, the operating point of 3.6, the envelope eq. 3.5 at a fitted full
 pressure); :func:`calibration_report` gives the mismatch to every source,
-including the DMSP-20 force map of REFERENCE_DATA.md.
+including the DMSP-20 force map of Martens and Boblan (Actuators 2017, appendix A1).
 """
 
 from __future__ import annotations
@@ -202,7 +202,7 @@ def _eq_3_5(rho_m):
     return -0.304 * r ** 2 + 361.3 * r - 107095.7
 
 
-# DMSP-20-300 force map (REFERENCE_DATA.md): contraction -> force [N] at 6 bar.
+# DMSP-20-300 force map (Martens and Boblan, Actuators 2017, appendix A1): contraction -> force [N] at 6 bar.
 DMSP20_6BAR = ((0.013, 1460.0), (0.06, 1004.0), (0.11, 715.0), (0.167, 444.0))
 
 

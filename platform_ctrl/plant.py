@@ -418,7 +418,7 @@ class _ActuatorBank:
         if u.shape != self.Q.shape:
             raise InputError(f"valve command: expected {self.Q.size} voltages, got {u.size}")
         # a NaN command is a broken controller: the valve's own fail-safe is its
-        # mid position (REFERENCE_DATA.md), 5 V.
+        # mid position (Festo MPYE operating instructions), 5 V.
         return np.where(np.isfinite(u), np.clip(u, 0.0, 10.0), 5.0)
 
     def set_pressure(self, p_rel: np.ndarray) -> None:

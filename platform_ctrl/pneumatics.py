@@ -3,7 +3,7 @@
 Pure functions in SI units (absolute pressures where the physics needs them):
 
 * :func:`iso6358_mass_flow`: ISO 6358 flow of a restriction with sonic
-  conductance C and critical pressure ratio b (REFERENCE_DATA.md, Festo MPYE).
+  conductance C and critical pressure ratio b (Festo MPYE catalogue).
 * :func:`valve_mass_flow`: the proportional 5/3 valve (MPYE-5-1/8-LF) on one
   muscle port: spool position -> a supply metering edge and an exhaust
   metering edge, with a leak-balance centre.
@@ -12,9 +12,9 @@ Pure functions in SI units (absolute pressures where the physics needs them):
   writes it in absolute pressure (the polytropic law holds for it); the
   thesis's controller model uses the relative pressure.
 * :class:`Spool`: the spool as a second-order lag of the set-point
-  (limit frequency 95 Hz, REFERENCE_DATA.md), a thin stateful wrapper.
+  (limit frequency 95 Hz, Festo MPYE catalogue), a thin stateful wrapper.
 
-The valve centre is 5 V (Festo; ARCHITECTURE.md item 6, docs/actuator_notes.md). Below it
+The valve centre is 5 V (Festo; open point 6, docs/open_points.md, docs/actuator_notes.md). Below it
 the muscle port is open to exhaust, above it to supply; around the centre both
 metering edges pass a little air (the leak balance of the closed centre, up
 to 20 l/min), so that a set-point between about 3.4 V and 6.4 V holds a
@@ -41,7 +41,7 @@ class ValveParams:
     """MPYE-5-1/8-LF on one port. C [m^3/(s Pa)] of the fully open edge, b, spool
     fraction that both edges stay open at centre (leak balance), dead zone."""
 
-    C: float = 1.5625e-8          # 6.25 l/(s bar) x 350/1400 (REFERENCE_DATA.md estimate)
+    C: float = 1.5625e-8          # 6.25 l/(s bar) x 350/1400 (estimate: not published for the LF variant)
     b: float = 0.23
     u_centre_V: float = 5.0
     u_span_V: float = 5.0         # 0 V and 10 V are the ends of the spool stroke

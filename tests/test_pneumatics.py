@@ -1,4 +1,4 @@
-"""Valve and muscle gas dynamics of the truth plant (thesis 4.1, REFERENCE_DATA.md)."""
+"""Valve and muscle gas dynamics of the truth plant (thesis 4.1; Festo MPYE catalogue)."""
 
 import math
 
@@ -45,7 +45,7 @@ def test_filling_obeys_the_energy_balance():
 
 
 def test_fill_rate_and_leak_match_the_references():
-    # REFERENCE_DATA.md: a 20 mm x 250 mm muscle fills at roughly 100-200 bar/s
+    # the ISO 6358 law with the MPYE's flow: a 20 mm x 250 mm muscle fills at roughly 100-200 bar/s
     rate = pn.pressure_rate(pn.P_ATM + 1e5, pn.valve_mass_flow(1.0, pn.P_ATM + 1e5, PS, V), 7.9e-5, 0.0)
     assert 100e5 < rate < 250e5
     # closed-centre leakage up to 20 l/min (ANR)

@@ -33,7 +33,7 @@ def test_left_right_mirror_symmetry(segment, axis):
 def test_unloaded_equilibrium_is_reported(segment):
     eq = solve_equilibrium(segment, segment.load([0, 0, 0], [0, 0, 0]))
     assert eq.residual < 1e-9
-    # the neutral pose is not an equilibrium (facets overlap, ARCHITECTURE.md item 9)
+    # the neutral pose is not an equilibrium (facets overlap, open point 9)
     assert np.abs(eq.q).max() > 1e-5
     assert np.abs(segment.displacement(eq.q)[:3]).max() < 1e-3
 

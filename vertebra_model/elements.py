@@ -50,7 +50,7 @@ class LigamentCurves:
 
     Points (0, 0), A, B, C = (eps_max, F_max); past C the ligament has failed and
     its elastic force stays at F_max (plateau, zero stiffness): the decision of
-    ARCHITECTURE.md item 3, flagged by :meth:`elastic`. ``toe``: strain of the
+    open point 3 (docs/open_points.md), flagged by :meth:`elastic`. ``toe``: strain of the
     quadratic toe that makes the slack/taut transition C1 (0: none).
     """
 
