@@ -29,7 +29,7 @@ from numba import njit
 from platform_ctrl import IDENTIFIED_DIR
 from spinehil.core.errors import ParameterError
 from spinehil.core.files import write_text
-from spinehil.core.units import split_key, to_si
+from spinehil.core.units import UNITS, split_key, to_si
 
 GAMMA = 1.26
 S_SCALE_M = 0.02      # the polynomials use s / 20 mm and p / 5 bar (conditioning)
@@ -204,6 +204,10 @@ class ActuatorModel:
     # (s [m], increasing; p_offs [Pa]): the lowest measured pressure on the
     # unbuckled branch per stroke (4.3.1); below it g is extrapolated. None: p_range only.
     p_min_table: tuple[np.ndarray, np.ndarray] | None = None
+    # the force's hysteresis the residual analysis added (``[[augment]]`` effect "hysteresis" on
+    # the force channel): ((input "stroke" [m] | "pressure" [Pa], Dahl width, amplitude [N]), ...),
+    # Q = g(s, p) + amplitude z with dz/dx = (1 - z sgn dx) / width (spinehil residual); () none
+    force_hysteresis: tuple = ()
     _grid: tuple | None = field(default=None, repr=False, compare=False)
     _vcache: tuple | None = field(default=None, repr=False, compare=False)
 
@@ -423,7 +427,36 @@ class ActuatorModel:
                    get("volume", "dVds_coefficients", "area", vec=True),
                    get("volume", "V0", "volume"), u, k, l,
                    (get("force_polynomial", "p_min", "pressure"), get("force_polynomial", "p_max", "pressure")),
-                   p_min_table=p_min_table)
+                   p_min_table=p_min_table, force_hysteresis=_force_hysteresis(tree, where))
+
+
+def _force_hysteresis(tree: dict, where: str) -> tuple:
+    """The force-hysteresis terms of a residual-augmented model file: its ``[[augment]]`` tables
+    with effect "hysteresis" on a force channel (``Q`` and the actuator's number) as output,
+    each ``"width [m]"`` (of the stroke) or ``"width [<pressure unit>]"`` and ``coefficients =
+    [amplitude (N)]`` (spinehil.residual.augmented writes them)."""
+    out = []
+    items = tree.get("augment", [])
+    for n, it in enumerate(items if isinstance(items, list) else [], start=1):
+        if not isinstance(it, dict) or it.get("effect") != "hysteresis" or it.get("role") != "output":
+            continue
+        ch = str(it.get("channel", ""))
+        if not (ch[:1] == "Q" and ch[1:].isdigit()):
+            continue
+        label = f"{where}: [[augment]] #{n} (hysteresis on {ch})"
+        widths = [(k, v) for k, v in it.items() if split_key(k)[0] == "width"]
+        coef = it.get("coefficients")
+        if len(widths) != 1 or not isinstance(coef, list) or len(coef) != 1:
+            raise ParameterError(f"{label}: needs one 'width [unit]' and coefficients = [amplitude in N]")
+        (key, w), unit = widths[0], split_key(widths[0][0])[1]
+        if unit not in UNITS or UNITS[unit][0] not in ("length", "pressure"):
+            raise ParameterError(f"{label}: {key!r}: the width is a stroke [m, mm] or a pressure [Pa, bar]")
+        dim = UNITS[unit][0]
+        w = to_si(float(w), unit, dim, f"{label} {key!r}")
+        if not (math.isfinite(w) and w > 0 and math.isfinite(float(coef[0]))):
+            raise ParameterError(f"{label}: the width must be > 0 and the amplitude finite")
+        out.append(("stroke" if dim == "length" else "pressure", w, float(coef[0])))
+    return tuple(out)
 
 
 def load_identified(folder: str | Path | None = None) -> list[ActuatorModel]:

@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl.actuator_model import ActuatorModel
-from platform_ctrl.control_kernels import improved_step, pack
+from platform_ctrl.control_kernels import N_STATE, improved_step, pack
 from platform_ctrl.signals import Measurement
 
 log = logging.getLogger("spinehil.control")
@@ -345,7 +345,12 @@ class ImprovedController:
        reference model's force (the inner loop's expected response), so it
        corrects model error, hysteresis, spread and drift (an online
        re-identification of the force offset) without fighting transients;
-       it stops integrating while the valve command saturates (anti-windup).
+       it stops integrating while the valve command saturates (anti-windup);
+    4. where the model has one (``ActuatorModel.force_hysteresis``: a residual-augmented
+       file's Dahl term in the pressure), the force's pressure hysteresis is expected in
+       the force the pressure is aimed at, so the integral need not catch it up at every
+       reversal (:func:`~platform_ctrl.control_kernels.improved_step`; docs/hil.md,
+       "Rendering accuracy").
     """
 
     name = "improved"
@@ -354,8 +359,9 @@ class ImprovedController:
         self.models, self.dt, self.g = models, dt, gains
         n = len(models)
         self.arr = pack(models)
-        # per leg: p_ref, p_ref_dot, dp_I, filtered stroke, stroke rate, previous p^T, has-previous
-        self.st = np.zeros((n, 7))
+        # per leg: p_ref, p_ref_dot, dp_I, filtered stroke, stroke rate, previous p^T, has-previous,
+        # the pressure hysteresis' state and the p_ref it last saw (control_kernels.improved_step)
+        self.st = np.zeros((n, N_STATE))
         self.gains_arr = np.array([gains.k_pressure, gains.k_force_i, gains.ref_bandwidth,
                                    gains.rate_fraction, gains.stroke_filter])
         self.started = False

@@ -39,6 +39,8 @@ class PackedModels(NamedTuple):
     dv: np.ndarray       # (n, c) dV/ds coefficients in s / S_SCALE_M [m^2]
     iv: np.ndarray       # (n, c + 1) V(s) - V0 coefficients in s / S_SCALE_M [m^3]
     V0: np.ndarray       # (n,) V(s = 0) [m^3]
+    hy: np.ndarray       # (n, 2) the force's pressure hysteresis: Dahl width [Pa], amplitude [N]
+                         # (ActuatorModel.force_hysteresis; amplitude 0: none)
 
 
 def pack(models) -> PackedModels:
@@ -68,7 +70,27 @@ def pack(models) -> PackedModels:
     dv = np.array([m.dVds_coef for m in models])
     iv = np.array([np.polynomial.polynomial.polyint(m.dVds_coef) * S_SCALE_M for m in models])
     V0 = np.array([m.V0 for m in models])
-    return PackedModels(float(s0), float(ds), p0, float(dp), Qg, npv, ug, k, l, pm_s, pm_p, lo, hi, dv, iv, V0)
+    hy = np.zeros((len(models), 2))
+    hy[:, 0] = 1.0                          # a width for the legs without a term (unused there)
+    for i, m in enumerate(models):
+        for inp, w, a in m.force_hysteresis:
+            if inp == "pressure":           # the stroke's is left to the integral (improved_step)
+                hy[i] = w, a
+    return PackedModels(float(s0), float(ds), p0, float(dp), Qg, npv, ug, k, l, pm_s, pm_p, lo, hi, dv, iv, V0, hy)
+
+
+N_STATE = 9     # columns of the improved controller's state (improved_step)
+
+
+@njit(cache=True)
+def _dahl(z, dx, w):
+    """The Dahl state z in [-1, 1] after an increment dx of its input (memory width w > 0):
+    dz/dx = (1 - z sgn dx) / w, exact for one step of constant sign (as
+    spinehil.residual.effects.dahl_state, which identifies it)."""
+    if dx == 0.0:
+        return z
+    sg = 1.0 if dx > 0.0 else -1.0
+    return sg + (z - sg) * np.exp(-abs(dx) / w)
 
 
 @njit(cache=True)
@@ -88,9 +110,17 @@ def improved_step(arr, st, gains, Q, p, s, F_T, F_goal, dt):
     ahead [N]; dt: the step [s]. Eqs. 4.38 (p^T), 4.21 (f1 = pdot + f2 ds/dt)
     and 4.36 (u from f1) with the pressure reference and integral correction.
 
-    st (n, 7) state: p_ref, p_ref_dot, dp_I, s_f, s_dot, pT_prev, has_prev (0/1);
+    st (n, N_STATE) state: p_ref, p_ref_dot, dp_I, s_f, s_dot, pT_prev, has_prev (0/1),
+    z_p (the pressure hysteresis' state) and the p_ref it last saw;
     gains: k_pressure, k_force_i, ref_bandwidth, rate_fraction, stroke_filter.
     Returns the valve voltages (n,).
+
+    Pressure hysteresis of the force (``arr.hy``, from the model file's Dahl term): the force
+    the model expects is g(s, p) + Q_h, Q_h = a z_p with z_p the Dahl state of the pressure
+    reference, so the pressure is aimed at g_s^-1(F - Q_h) and the integral corrects only
+    what the model still misses. A hysteresis in the stroke is not compensated: it is
+    friction-like, the damping the platform's loop relies on, and compensating it (even a
+    quarter of it) drove the implant runs to the safe state (docs/hil.md, "Rendering accuracy").
     """
     s0, ds, p0, dp, Qg, npv = arr.s0, arr.ds, arr.p0, arr.dp, arr.Qg, arr.npv
     ug, k, l, pm_s, pm_p, lo_, hi_ = arr.ug, arr.k, arr.l, arr.pm_s, arr.pm_p, arr.lo, arr.hi
@@ -99,12 +129,19 @@ def improved_step(arr, st, gains, Q, p, s, F_T, F_goal, dt):
     n = Q.shape[0]
     u = np.empty(n)
     a = dt / (tau_s + dt)
+    hy = arr.hy
     for i in range(n):
         s_new = st[i, 3] + a * (s[i] - st[i, 3])
         st[i, 4] = (s_new - st[i, 3]) / dt
         st[i, 3] = s_new
+        Qh = 0.0
+        if hy[i, 1] != 0.0:
+            if st[i, 6] > 0.5:
+                st[i, 7] = _dahl(st[i, 7], st[i, 0] - st[i, 8], hy[i, 0])
+            st[i, 8] = st[i, 0]
+            Qh = hy[i, 1] * st[i, 7]
         lo = max(lo_[i], np.interp(s[i], pm_s[i], pm_p[i]))
-        pT = pressure_for_force_k(Qg[i], npv[i], s0, ds, p0[i], dp, lo, hi_[i], s[i], F_goal[i])
+        pT = pressure_for_force_k(Qg[i], npv[i], s0, ds, p0[i], dp, lo, hi_[i], s[i], F_goal[i] - Qh)
         dpT = (pT - st[i, 5]) / dt if st[i, 6] > 0.5 else 0.0
         st[i, 5] = pT
         st[i, 6] = 1.0
@@ -121,7 +158,7 @@ def improved_step(arr, st, gains, Q, p, s, F_T, F_goal, dt):
         st[i, 0] += dt * st[i, 1]
         F_ref, dQdp = grid_cell(Qg[i], npv[i], s0, ds, p0[i], dp, s[i], st[i, 0])
         dQdp = min(dQdp, -5e-5)
-        e = F_ref - Q[i]
+        e = F_ref + Qh - Q[i]
         p_cmd = st[i, 0] + st[i, 2]
         pdot = st[i, 1] + k_p * (p_cmd - p[i])
         f2 = GAMMA * p[i] / V * _horner(dv[i], x)

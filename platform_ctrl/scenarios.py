@@ -24,7 +24,6 @@ target, as the thesis's figures; the true forces are reported beside them.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -36,6 +35,7 @@ from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
 from platform_ctrl.plant import Effects, PlatformRig, TestBed
 from spinehil.core.errors import InputError
+from spinehil.core.progress import bar
 
 LEAD_IN_S = 3.0          # settle on the first target before t = 0 (not scored)
 SAMPLE_S = 1e-3
@@ -141,18 +141,38 @@ def _make_controller(name: str, models: list[ActuatorModel], scn: Scenario):
 
 
 def run_scenario(scn: Scenario, controller: str, models: list[ActuatorModel], effects: Effects = Effects(),
-                 seed: int = 0, progress: bool = False) -> Run:
-    """Simulate one scenario with one controller on the truth plant (1 ms samples)."""
+                 seed: int = 0, progress: bool = False, truth: dict | None = None, sensor_error=None,
+                 calibration=None, lead_s: float | None = None, on_sample=None) -> Run:
+    """Simulate one scenario with one controller on the truth plant (1 ms samples).
+
+    ``truth``: the truth plant's parameters (default its file); ``sensor_error``: a
+    :class:`~platform_ctrl.calibration.Calibration` the rig's sensors read through;
+    ``calibration``: the one the controller corrects its samples with; ``lead_s`` [s]: the
+    improved controller's target preview (:class:`~platform_ctrl.control.ImprovedGains`
+    ``lead``; e.g. a valve-input delay the residual analysis found); ``on_sample(t, u,
+    meas)``: called with each sample as the rig measured it."""
     n = 1 if scn.rig == "actuator" else 6
     if len(models) != n:
         raise InputError(f"{scn.name}: needs {n} actuator model(s), got {len(models)}")
     if scn.rig == "actuator":
-        rig = TestBed(1, s_set=scn.stroke, effects=effects, seed=seed)
+        rig = TestBed(1, s_set=scn.stroke, truth=truth, effects=effects, seed=seed)
         g = None
     else:
-        rig = PlatformRig(effects=effects, seed=seed)
+        rig = PlatformRig(truth=truth, effects=effects, seed=seed)
         g = rig.g
+    plant = rig
+    if sensor_error is not None:
+        from platform_ctrl.calibration import MiscalibratedRig
+        rig = MiscalibratedRig(plant, sensor_error.first(n))
+    cal = calibration.first(n) if calibration is not None else None
+    correct = cal.corrector() if cal is not None else (lambda m: m)
+    valve = cal.valve_command if cal is not None else (lambda u: u)
+    if lead_s is None and cal is not None and cal.lead_s > 0:
+        lead_s = cal.lead_s
     ctrl = _make_controller(controller, models, scn)
+    if lead_s is not None and isinstance(ctrl, ImprovedController):
+        from dataclasses import replace
+        ctrl.g = replace(ctrl.g, lead=float(lead_s))
     # the test bed clamps the muscle at its set stroke (thesis 4.4: -20 mm for Fig. 4.34): its guard
     # bounds the stroke 1.5 mm about that, the platform's guard 1 mm inside the legs' end stops
     limits = Limits(stroke=abs(scn.stroke) + 0.0015) if scn.rig == "actuator" else Limits()
@@ -171,10 +191,11 @@ def run_scenario(scn: Scenario, controller: str, models: list[ActuatorModel], ef
     for i in range(n):
         mp_i = _truth_muscle(rig, i)
         rig.X[i, 4] = mu.pressure_for_force(mp_i, float(rig.truth()["s"][i]), float(Q0[i])) + 101325.0
-    meas = rig.measure()
+    meas = correct(rig.measure())
     u = np.array([5.0] * n)
+    pb = bar(total=N, desc=f"{scn.name} [{controller}]", unit="ms", show=progress)
     pt1 = np.array(Q0, float)
-    report_every = max(1, N // 20)
+    report_every = max(1, N // 200)
     for kk in range(N):
         t = (kk - N0) * SAMPLE_S
         # step scenarios hold their initial value before t = 0; the others their t = 0 value
@@ -192,17 +213,19 @@ def run_scenario(scn: Scenario, controller: str, models: list[ActuatorModel], ef
             F_cmd = F_ideal
         if kk % n_ctrl == 0:
             if controller == "improved":
-                u_new = ctrl.step(t, meas, F_cmd, F_lead)
+                u_new = valve(ctrl.step(t, meas, F_cmd, F_lead))
             else:
-                u_new = ctrl.step(t, meas, F_cmd)
+                u_new = valve(ctrl.step(t, meas, F_cmd))
             u, _ = guard.filter(t, meas, F_cmd, u_new)
-        meas = rig.step(u)
+        raw = rig.step(u)
+        if on_sample is not None:
+            on_sample(t + SAMPLE_S, u, raw)
+        meas = correct(raw)
         rec["ideal"][kk], rec["cmd"][kk] = F_ideal, F_cmd
         rec["Q"][kk], rec["Qt"][kk], rec["p"][kk], rec["u"][kk] = meas.Q, rig.Q, meas.p, u
-        if progress and kk % report_every == 0:
-            print(f"\r  {scn.name} [{controller}] {100 * kk / N:3.0f} %", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(f"\r  {scn.name} [{controller}] done  ", file=sys.stderr, flush=True)
+        if kk % report_every == 0:
+            pb.update(report_every)
+    pb.close()
     return Run(scn.name, controller, t_arr, rec["ideal"], rec["cmd"], rec["Q"], rec["Qt"], rec["p"], rec["u"],
                list(guard.events))
 

@@ -269,7 +269,7 @@ def run_case(name: str, out: Path, deadline_ms: float = 15.0) -> dict[str, Any]:
                 pass
         box["done"] = True
 
-    res = run_hil(str(proto), out, mode=mode, progress=False, deadline_ms=deadline_ms, linger_s=OBSERVE_S + 1.0,
+    res = run_hil(str(proto), out, mode=mode, progress=False, foxglove=False, deadline_ms=deadline_ms, linger_s=OBSERVE_S + 1.0,
                   inject=inject, timeout_s=hold + 60.0)
     obs = box.get("obs")
     row: dict[str, Any] = {"case": name, "mode": mode, "expected_outcome": expect, "outcome": res.get("outcome"),

@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from spinehil.core import progress
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_json  # noqa: F401  (re-exported)
-
 
 # |--load| at most: far beyond any load on a cervical segment, well inside finite arithmetic
 LOAD_BOUND = {"force": 1e4, "moment": 1e3}     # [N], [Nm]
@@ -69,51 +69,59 @@ def _machine(m: dict, python: bool = False) -> str:
 # ------------------------------------------------------------------ commands
 
 def cmd_validate(args) -> int:
-    from vertebra_model.calibration import calibrated_params, load_calibration
+    from vertebra_model.calibration import BIOFIDELIC_SET
     from vertebra_model.model import Segment
-    from vertebra_model.validation import format_table, plot, validate
+    from vertebra_model.parameters import THESIS_SET, load_params
+    from vertebra_model.validation import (
+        format_comparison,
+        format_curves,
+        format_table,
+        moment_rotation_curves,
+        plot,
+        plot_curves,
+        validate,
+    )
 
     variants = [args.facets] if args.facets else ["cylinder", "hyperellipsoid"]
     params = _params(args)
+    other = load_params(THESIS_SET if params.name != THESIS_SET else BIOFIDELIC_SET)
     results = {fm: validate(Segment(params, facets=fm)) for fm in variants}
-    calib = load_calibration()
-    calibrated = {fm: validate(Segment(calibrated_params(), facets=fm)) for fm in variants}
+    compare = {fm: validate(Segment(other, facets=fm)) for fm in variants}
     for fm in variants:
         print(format_table(results[fm]))
         un = results[fm]["unloaded_equilibrium"]
-        print("unloaded equilibrium (no load; the neutral pose of Table 2.3 is not one, item 9): "
+        print("unloaded equilibrium (no load): "
               + ", ".join(f"{k} = {v:+.3f}" for k, v in un["pose"].items())
               + f"; facets {un['elements']['facet_left']['force_N']:.1f} N each side")
         print()
-    print("Calibrated open points (tuned on the force cases AS/PS/LS/TNS/CMP only; "
-          f"values {calib['values']}):")
-    print(f"{'case':5s} " + " ".join(f"{fm + ' uncal.':>22s} {fm + ' calib.':>22s}" for fm in variants))
-    for i, c in enumerate(results[variants[0]]["cases"]):
-        cells = []
-        for fm in variants:
-            u, k = results[fm]["cases"][i], calibrated[fm]["cases"][i]
-            fmt = (lambda r: f"{r['model']:7.3f} (z {r['z']:+5.2f})" if r["z"] is not None
-                   else f"{r['model']:7.3f} {r['unit']}        ")
-            cells.append(f"{fmt(u):>22s} {fmt(k):>22s}")
-        print(f"{c['name']:5s} " + " ".join(cells))
-    moments = [c for c in results[variants[0]]["cases"] if c["z"] is not None]
-    inside = [c["name"] for c in moments if abs(c["z"]) <= 1.0]
-    print(f"\nmoment cases within 1 SD ({variants[0]}, uncalibrated): {len(inside)}/{len(moments)} "
-          f"({', '.join(inside)})")
-
+    print(format_comparison({params.name: results, other.name: compare}, variants))
+    curves = {}
+    if not args.no_curves:
+        seg_sets = {params.name: params, other.name: other}
+        curves = {name: moment_rotation_curves(Segment(p, facets=variants[0])) for name, p in seg_sets.items()}
+        for name, c in curves.items():
+            print(f"\n{name} ({variants[0]} facets): " + format_curves(c))
     primary = dict(results[variants[0]])
     primary["variants"] = {fm: results[fm] for fm in variants}
-    primary["calibrated"] = {"values": calib["values"], "tuned_on": calib["meta"].get("tuned_on"),
-                             "variants": calibrated}
+    primary["compare"] = {"parameters": other.name, "variants": compare}
+    primary["calibrated"] = {"parameters": params.name, "source": params.source}
+    primary["curves"] = curves
     if args.plot:
         write_atomic(args.plot, lambda tmp: plot([results[fm] for fm in variants], tmp))
         print(f"plot: {args.plot}")
+    if args.curves and curves:
+        if Path(args.curves).suffix.lower() == ".png":
+            write_atomic(args.curves, lambda tmp: plot_curves(curves, tmp))
+            print(f"curves: {args.curves}")
+        else:
+            _json_out(args.curves, curves, "curves")
     _json_out(args.json, primary)
     return 0
 
 
 def cmd_solve(args) -> int:
     import numpy as np
+
     from vertebra_model.model import Segment
     from vertebra_model.statics import solve_equilibrium
     from vertebra_model.validation import element_report, load_dict, pose_dict
@@ -148,8 +156,63 @@ def cmd_solve(args) -> int:
 
 def cmd_bench(args) -> int:
     run = {"model": _bench_model, "platform": _bench_platform, "control": _bench_control,
-           "loop": _bench_loop, "stability": _bench_stability, "faults": _bench_faults}[args.target]
+           "loop": _bench_loop, "stability": _bench_stability, "faults": _bench_faults,
+           "population": _bench_population, "residual": _bench_residual,
+           "close-loop": _bench_close_loop}[args.target]
     return run(args)
+
+
+def _bench_close_loop(args) -> int:
+    """Act on what the residual analysis finds, before and after (spinehil.bench_closeloop)."""
+    from spinehil.bench_closeloop import bench_close_loop, format_close_loop
+    out = args.out or "runs/close_loop"
+    res = bench_close_loop(out, short=args.short, progress=None if progress.quiet() else progress.say,
+                           seed=args.seed, source=args.source)
+    print(f"{_machine(res['machine'])}; output {out}/")
+    print(format_close_loop(res))
+    _json_out(args.json, res)
+    return 0
+
+
+def _bench_residual(args) -> int:
+    """The residual analysis on its benchmark corpus (spinehil.bench_residual)."""
+    from spinehil.bench_residual import bench_residual
+    res = bench_residual(null_seeds=args.null_seeds, only=args.cases, progress=None if args.quiet else print,
+                         rows_path=args.rows)
+    f = lambda v, fmt: "-" if v is None else fmt.format(v)
+    print(f"{res['cases']} records: named right {f(res['named_right_fraction'], '{:.0%}')}, null false claims "
+          f"{f(res['null_false_claim_fraction'], '{:.1%}')} of {res['null_records']}, unexplained right "
+          f"{f(res['unexplained_right_fraction'], '{:.0%}')}, median held-out reduction {f(res['median_reduction'], '{:.1f}')}x, "
+          f"median {f(res['seconds_median'], '{:.1f}')} s per record")
+    for m in res["missed"]:
+        print(f"target missed: {m}")
+    _json_out(args.json, res)
+    return 0 if res["passed"] else 1
+
+
+def _bench_population(args) -> int:
+    """The population study on 1 and 2 local Dask workers (spinehil.bench_population)."""
+    from spinehil.bench_population import bench_population, format_bench
+    res = bench_population(n=args.n if args.n is not None else 8, seed=args.seed)
+    print(_machine(res["machine"], python=True))
+    print(format_bench(res))
+    _json_out(args.json, res)
+    return 0
+
+
+def cmd_population(args) -> int:
+    """N virtual specimens from a spread file on Dask; table, corridors, plots (docs/population.md)."""
+    from spinehil.population import format_study, population, write_outputs
+    bar = progress.bar(total=args.n, desc="specimens", unit="specimen")
+    try:
+        study = population(args.protocol, args.n, args.implant, args.spread, args.seed, args.workers,
+                           args.scheduler, args.effects, progress=lambda r: bar.update(1))
+    finally:
+        bar.close()
+    print(format_study(study))
+    for path in write_outputs(study, args.out):
+        print(f"written: {path}")
+    return 0
 
 
 def _bench_faults(args) -> int:
@@ -167,13 +230,18 @@ def _bench_faults(args) -> int:
 def _bench_stability(args) -> int:
     from spinehil.bench import bench_stability
 
-    res = bench_stability(modes=tuple(args.modes.split(",")))
+    freqs = [] if args.freq_hz is None else [_positive(x, "--freq-hz") for x in args.freq_hz.split(",")]
+    res = bench_stability(modes=tuple(args.modes.split(",")), freqs=freqs)
     print(f"virtual coupling K_c = {res['coupling_N_per_m_Nm_per_rad']} (N/m x3, Nm/rad x3), "
           f"{res['articulating_coupling_Nm_per_rad']:g} Nm/rad for an articulating implant; lockstep, all effects")
     for name, r in res["protocols"].items():
         runs = ", ".join(f"x{x['scale']:g} {'stable' if x['stable'] else 'unstable at %.2f s' % x['ran_s']}"
                          for x in r["runs"])
         print(f"  {name:24s} {r['mode']:8s} {r['scaled']:10s} margin >= {r['margin']:g}  ({runs})")
+        if "max_error_deg" in r:
+            print("      max |HIL - statics| [deg]: " + "; ".join(
+                f"{a} " + ", ".join(f"{e:.2f} at {f} Hz" for f, e in by_f.items())
+                for a, by_f in r["max_error_deg"].items()))
     _json_out(args.json, res)
     return 0
 
@@ -181,14 +249,27 @@ def _bench_stability(args) -> int:
 def _bench_model(args) -> int:
     from spinehil.bench import bench_model
 
-    res = bench_model(n_wrench=args.n)
+    res = bench_model(n_wrench=args.n if args.n is not None else 5000)
     t = res["targets"]
     print(_machine(res["machine"], python=True))
-    print(f"wrench(pose, twist): median {res['wrench_us_median']:.1f} us, p99 {res['wrench_us_p99']:.1f} us "
-          f"(target <= {t['wrench_us_median']:.0f} us median)")
+    print(f"load average {res['load_average'][0]:.1f}; parameters {res['params']}")
+    print(f"wrench(pose, twist) along a flexion-extension cycle ({res['cycle_poses']} poses, facet pairs in "
+          f"contact: {res['cycle_facet_pairs_in_contact']}): median {res['wrench_us_median']:.1f} us, p99 "
+          f"{res['wrench_us_p99']:.1f} us; both pairs in contact: median {res['wrench_contact_us_median'] or 0:.1f} us, "
+          f"p99 {res['wrench_contact_us_p99'] or 0:.1f} us (target <= {t['wrench_us_median']:.0f} us median)")
     print(f"Newton equilibrium FLX 1.8 Nm + 49 N: median {res['equilibrium_ms_median']:.2f} ms, "
-          f"p99 {res['equilibrium_ms_p99']:.2f} ms, {res['equilibrium_iterations']} iterations "
+          f"p99 {res['equilibrium_ms_p99']:.2f} ms, {res['equilibrium_iterations']} iterations; EXT: median "
+          f"{res['equilibrium_extension_ms_median']:.2f} ms, {res['equilibrium_extension_iterations']} iterations "
           f"(target <= {t['equilibrium_ms_median']} ms)")
+    b = res.get("baseline")
+    if b and b["why"]:
+        print(f"speed-up against {b['commit']}: none ({b['why']})")
+    elif b:
+        print(f"speed-up against {b['commit']} (same poses, taking turns in this run): wrench "
+              f"{b['speedup_wrench']:.2f}x ({b['wrench_us_median']:.1f} -> {res['wrench_us_median']:.1f} us), in "
+              f"contact {b['speedup_wrench_contact'] or 0:.2f}x, Newton FLX {b['speedup_equilibrium']:.2f}x, EXT "
+              f"{b['speedup_equilibrium_extension']:.2f}x (target >= {t['speedup_wrench']}x on wrench); "
+              f"wrench difference {b['wrench_difference_max']:.1e} N/Nm, equilibria {b['equilibrium_difference_max']:.1e}")
     print(f"dynamic relaxation to rest: median {res['relaxation_ms_median']:.0f} ms "
           f"({res['relaxation_steps']} steps, {res['relaxation_simulated_s']:.2f} s simulated, "
           f"pose difference {res['relaxation_pose_difference_max']:.1e})")
@@ -274,8 +355,10 @@ def _bench_control(args) -> int:
                 from spinehil.core.paramfile import suggest
                 raise InputError(f"scenario {n!r} unknown" + suggest(n, known))
     models = load_identified(args.models)
+    from platform_ctrl.calibration import load_for
+    # the sensor calibration, the valves' dead bands and input delays of the models folder
     res = bench_control(models, names, short=args.short, effects_spec=args.effects, seed=args.seed,
-                        plot_dir=args.plot)
+                        plot_dir=args.plot, calibration=load_for(args.models, args.calibration))
     print(f"{_machine(res['machine'])}; truth-plant effects: "
           f"{res['effects']}; seed {res['seed']}{'; SHORT runs' if args.short else ''}")
     print(format_control(res))
@@ -327,31 +410,83 @@ def cmd_conformance(args) -> int:
 
 
 def cmd_implant_test(args) -> int:
-    from spinehil.implant_run import format_implant_test, implant_test
-    res = implant_test(args.protocol, args.implant, args.effects, progress=False)
-    print(format_implant_test(res))
+    from platform_ctrl.actuator_model import load_identified
+    from platform_ctrl.calibration import load_for
+    from spinehil.implant_run import format_implant_test, implant_test, merge_errors
+    opts = {"models": load_identified(args.models) if args.models else None,
+            "calibration": load_for(args.models, args.calibration), "params": args.params}
+    freqs = [None] if args.freq_hz is None else [_positive(x, "--freq-hz") for x in args.freq_hz.split(",")]
+    runs = [implant_test(args.protocol, args.implant, args.effects, progress=True, hil_options=opts,
+                         freq_hz=f, cycles=args.cycles) for f in freqs]
+    for res in runs:
+        print(format_implant_test(res))
+    res = runs[0] if len(runs) == 1 else {"protocol": runs[0]["protocol"], "implant": runs[0]["implant"],
+                                          "effects": args.effects, "runs": runs,
+                                          "max_error_deg": merge_errors(runs)}
     _json_out(args.json, res, "JSON")
     return 0
 
 
+def _positive(text: str, option: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (v > 0 and v < float("inf")):
+        raise InputError(f"{option}: {text!r} is not a positive number")
+    return v
+
+
 def cmd_residual(args) -> int:
-    from spinehil.residual.augmented import save_augmented
+    from spinehil.residual.analysis import format_text, legacy_view, run
+    from spinehil.residual.augmented import act_on
     from spinehil.residual.data import RecordingKey
-    from spinehil.residual.report import format_text, plots, run
+    from spinehil.residual.report import plots
+
+    if getattr(args, "table", None):
+        return _residual_table(args)
+    if not args.data:
+        raise InputError("residual: give DATA (a CSV, recording or .mat file) or --table NAME")
 
     def say(msg):
         print(msg, flush=True)
     rep, res, base = run(args.data, args.model, args.models, RecordingKey(args.key_file, args.allow_unauthenticated),
                          args.facets, progress=say if not args.quiet else None)
     if args.report:
-        rep["plots"] = plots(rep, res, base, args.report)
-        if res["found"]:
-            rep["augmented_model"] = save_augmented(Path(args.report) / "augmented", args.model,
-                                                    res["found"], base.model_files)
+        legacy = legacy_view(res)          # the plots' and augmented model's view (docs/residual.md, "Result")
+        rep["plots"] = plots(rep, legacy, base, args.report)
+        if legacy["found"] or rep["effects"]:
+            rep["augmented_model"] = act_on(legacy["found"], args.model, Path(args.report) / "augmented",
+                                            base.model_files, str(args.data), report_effects=rep["effects"])
     print(format_text(rep))
     for k in ("plots", "augmented_model"):
         if rep.get(k):
             print(f"{k.replace('_', ' ')}: {', '.join(rep[k])}")
+    _json_out(args.json, rep, "JSON")
+    return 0
+
+
+def _residual_table(args) -> int:
+    """A measured static table against the actuator model (spinehil.residual.tables)."""
+    from spinehil.residual import tables
+    if args.data:
+        raise InputError("residual: give DATA or --table, not both")
+    if args.model != "actuator":
+        raise InputError(f"residual --table {args.table}: a table of the actuator, not the {args.model} model")
+    if args.table == "table_4_2":
+        rep = tables.table_4_2(args.models)
+        print(tables.format_table(rep))
+    else:
+        rep = tables.dmsp20_map(args.models)
+        im = rep["identified_model"]
+        print(f"{rep['table']}: {im['points']} points inside the identified model's range, RMS "
+              f"{im['rms_N']:.3g} N against its muscle force (" + ", ".join(
+                  f"{d['contraction_percent']:g} % {d['p_kPa']:g} kPa: {d['F_N']:.0f} vs {d['model_N']:.0f} N"
+                  for d in im["points_detail"]) + ")")
+        print(tables.format_table(rep["muscle_law"]))
+        loc = rep["muscle_law"]["located"]
+        print("  left, mean by contraction: " + ", ".join(f"{k} {v:+.1f} N" for k, v in
+                                                       loc["mean_residual_by_contraction_N"].items()))
     _json_out(args.json, rep, "JSON")
     return 0
 
@@ -361,11 +496,42 @@ RT_HELP = ("controller and rig under SCHED_FIFO (Linux, needs CAP_SYS_NICE; for 
 
 
 def cmd_demo(args) -> int:
-    """The main job: a full HIL run over Zenoh on the simulated rig (docs/hil.md)."""
-    args.protocol = "demo_wrench"
-    args.mode, args.rig, args.replay, args.facets, args.implant = None, "sim", None, "cylinder", None
-    args.rt = False
-    return cmd_run(args)        # 1 unless the run ended "done" (its summary says why)
+    """The main job: the C5-C6 model in the loop over Zenoh on the simulated rig (virtual mode,
+    protocols/demo.toml), then the range of motion beside the model's statics and Moroney 1988
+    (spinehil/demo.py; docs/hil.md, "The demo")."""
+    from spinehil import demo
+    from spinehil.hil.launcher import run_hil
+    from spinehil.hil.protocol import load_protocol
+
+    proto = load_protocol("demo")
+    out = args.out or f"runs/{proto.name}"
+    print(f"spinehil demo: the C5-C6 model in the loop over Zenoh (virtual mode, simulated rig), protocol "
+          f"{proto.name} ({proto.duration:.0f} s: {proto.description}), stream deadline {args.deadline_ms:g} ms, "
+          f"output {out}/")
+    if _live_port(args) is not None:
+        print(f"live view: open ws://localhost:{_live_port(args)} in Foxglove (docs/recording.md)")
+    res = run_hil(proto.name, out, mode="virtual", facets="cylinder", deadline_ms=args.deadline_ms,
+                  progress=demo.Progress(proto.duration), report=demo.report(proto), live_port=_live_port(args))
+    print(format_run(res))
+    for n, r in res.get("processes", {}).items():
+        if isinstance(r, dict) and r.get("safe_reason"):
+            print(f"  the {n}'s safe state: {r['safe_reason']}")
+    if "demo" in res:
+        print(demo.format_table(res["demo"]))
+    elif "demo_error" in res:
+        print(f"no range of motion: {res['demo_error']}")
+    for f in res.get("demo_plots", []):
+        print(f"moment-rotation plot: {f}")
+    return 0 if res["outcome"] == "done" else 1      # 1 unless the run ended "done" (the summary says why)
+
+
+def _live_port(args) -> int | None:
+    """The Foxglove live view's port of ``spinehil run/demo --live [--live-port N]``, else None."""
+    if not getattr(args, "live", False):
+        return None
+    if not 0 < args.live_port < 65536:
+        raise InputError(f"--live-port {args.live_port}: expected a TCP port 1..65535")
+    return args.live_port
 
 
 def cmd_run(args) -> int:
@@ -377,9 +543,13 @@ def cmd_run(args) -> int:
     mode = args.mode or proto.mode
     print(f"HIL run over Zenoh: protocol {proto.name} ({proto.duration:.0f} s), mode {mode}, "
           f"rig {'replay ' + args.replay if args.replay else 'simulated'}, output {out}/")
+    if _live_port(args) is not None:
+        print(f"live view: open ws://localhost:{_live_port(args)} in Foxglove (docs/recording.md)")
     res = run_hil(args.protocol, out, mode=mode, replay=args.replay, facets=args.facets,
                   deadline_ms=args.deadline_ms, implant=args.implant, rt_priority=args.rt,
-                  models=getattr(args, "models", None))
+                  models=getattr(args, "models", None), progress=not progress.quiet(),
+                  calibration=getattr(args, "calibration", None), params=getattr(args, "params", None),
+                  live_port=_live_port(args))
     print(format_run(res))
     return 0 if res["outcome"] == "done" else 1
 
@@ -399,7 +569,7 @@ def format_run(res: dict) -> str:
         lines.append("the protocol ran to its end without a safe state")
     for n, r in res.get("processes", {}).items():
         lines.append(f"  {n}: {json.dumps(r)[:200]}")
-    for k in ("plot", "csv"):
+    for k in ("plot", "csv", "foxglove"):
         if k in res:
             lines.append(f"{k}: {res[k]}")
     return "\n".join(lines)
@@ -437,22 +607,32 @@ def _jsonable(x: Any) -> Any:
 
 
 def cmd_calibrate(args) -> int:
-    from vertebra_model.calibration import CALIBRATION_FILE, calibrate, write_calibration
+    from vertebra_model.calibration import (
+        BIOFIDELIC_FILE,
+        calibrate,
+        write_parameter_set,
+    )
 
     res = calibrate()
-    print(f"calibrated on AS/PS/LS/TNS/CMP: {res['values']}")
-    print(f"rms log error {res['rms_log_error_before']:.3f} -> {res['rms_log_error_after']:.3f} "
-          f"({res['evaluations']} evaluations)")
-    out = Path(args.out) if args.out else CALIBRATION_FILE
-    write_calibration(res, out)
+    print(f"plate half-height (rule: touching at neutral) {res['half_height_mm']:.4f} mm; "
+          f"fitted on {', '.join(res['fitted_on'])}: {res['values']}")
+    print(f"rms weighted residual {res['rms_residual']:.3f} ({res['evaluations']} evaluations); "
+          "residuals " + ", ".join(f"{k} {v:+.2f}" for k, v in res["residuals"].items()))
+    ident = res["identifiability"]
+    print(f"identifiability: condition number {ident['condition_number']:.2f}, standard errors "
+          + ", ".join(f"{n} {e:.4f}" for n, e in zip(ident["parameters"], ident["standard_error"]))
+          + f", correlation {ident['correlation']}")
+    out = Path(args.out) if args.out else BIOFIDELIC_FILE
+    write_parameter_set(res, out)
     print(f"written: {out}")
+    _json_out(args.json, res)
     return 0
 
 
 def cmd_sensitivity(args) -> int:
     from vertebra_model.calibration import sensitivity, sensitivity_markdown
 
-    res = sensitivity(args.facets)
+    res = sensitivity(args.facets, args.params)
     md = sensitivity_markdown(res)
     print(md)
     _json_out(args.json, res, label=None)
@@ -464,14 +644,6 @@ def cmd_sensitivity(args) -> int:
 # ------------------------------------------------------------------ identify (thesis 4.3)
 
 QUICK = {"strokes": 5, "hold_s": 0.6, "step_strokes": 3, "step_hold_s": 1.0, "reset_s": 0.3}
-
-
-def _progress(start: float):
-    import time
-
-    def say(msg: str) -> None:
-        print(f"[{time.perf_counter() - start:6.1f} s] {msg}", file=sys.stderr, flush=True)
-    return say
 
 
 def _fit_rows(idents: dict) -> list[str]:
@@ -603,17 +775,18 @@ def cmd_identify(args) -> int:
     make_bed = lambda: TestBed(n=n, effects=effects, seed=args.seed)
     out = Path(args.out)
     start = time.perf_counter()
-    say = _progress(start)
+    say = progress.say      # on a terminal the experiments draw bars; their lines go to logs
+    step = None if progress.on_terminal() else say
     save = args.save_data
     say(f"p,s,F measurement (Table 4.1): {opts['strokes']} strokes x 25 pressure steps x {opts['hold_s']:g} s, "
         f"{n} actuator(s) at once")
     psf = idn.psf_experiment(make_bed, idn.stroke_grid(opts["strokes"]), opts["hold_s"],
-                             csv_path=out / "psf.csv" if save else None, progress=say)
+                             csv_path=out / "psf.csv" if save else None, progress=step)
     say(f"voltage steps (Table 4.3): {opts['step_strokes']} strokes x 2 x 16 steps x "
         f"({opts['reset_s']:g} + {opts['step_hold_s']:g}) s")
     steps = idn.voltage_step_experiment(make_bed, idn.stroke_grid(opts["step_strokes"]), opts["step_hold_s"],
                                         opts["reset_s"], csv_path=out / "steps.csv" if save else None,
-                                        progress=say)
+                                        progress=step)
     t_sim = psf["t"][-1] + steps["t"][-1]
     idents, comps = {}, {}
     bed = make_bed()
@@ -643,22 +816,35 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def _live_options(p) -> None:
+    p.add_argument("--live", action="store_true",
+                   help="serve the run live over the Foxglove WebSocket protocol on 127.0.0.1 (docs/recording.md)")
+    p.add_argument("--live-port", type=int, default=8765, help="port of the live view (default 8765)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from vertebra_model.parameters import DEFAULT_SET, THESIS_SET
+
     p = argparse.ArgumentParser(prog="spinehil", description="C5-C6 hardware-in-the-loop spine simulator")
     sub = p.add_subparsers(dest="command", required=True)
 
     def model_opts(sp):
         sp.add_argument("--facets", choices=["cylinder", "hyperellipsoid"], default="cylinder",
                         help="facet contact model (thesis 2.3.2 cylinders or de Jager's hyperellipsoids)")
-        sp.add_argument("--params", default="de_jager_1996", help="parameter set name or TOML path")
+        sp.add_argument("--params", default=DEFAULT_SET,
+                        help=f"parameter set name or TOML path (default {DEFAULT_SET}; the thesis's: {THESIS_SET})")
 
     v = sub.add_parser("validate", help="validate the vertebra model against published data")
     v.add_argument("dataset", choices=["moroney"])
     v.add_argument("--facets", choices=["cylinder", "hyperellipsoid"], default=None,
                    help="one facet model (default: both)")
-    v.add_argument("--params", default="de_jager_1996")
+    v.add_argument("--params", default=DEFAULT_SET,
+                   help=f"parameter set name or TOML path (default {DEFAULT_SET}); the other of "
+                        f"{DEFAULT_SET} / {THESIS_SET} is shown beside it")
     v.add_argument("--json", help="write the results as JSON")
     v.add_argument("--plot", help="write a Figure 2.17-style plot (PNG)")
+    v.add_argument("--curves", help="write the cyclic moment-rotation curves (.png: plot, else JSON)")
+    v.add_argument("--no-curves", action="store_true", help="skip the moment-rotation curves")
     v.set_defaults(func=cmd_validate)
 
     s = sub.add_parser("solve", help="static equilibrium of C5 under one load")
@@ -669,29 +855,45 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_solve)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=["model", "platform", "control", "loop", "stability", "faults"])
-    b.add_argument("--cases", help="faults: ';'-separated case names (default: every case)")
+    b.add_argument("target", choices=["model", "platform", "control", "loop", "stability", "faults", "population",
+                                      "residual", "close-loop"])
+    b.add_argument("--null-seeds", type=int, default=50, help="residual: null records across seeds (default 50)")
+    b.add_argument("--quiet", action="store_true", help="residual: no line per case")
+    b.add_argument("--rows", help="residual: append each case's row to this JSON-lines file as it finishes")
+    b.add_argument("--cases", help="faults: ';'-separated case names (default: every case); "
+                                   "residual: the cases whose id contains this")
     b.add_argument("--deadline-ms", type=float, default=15.0, help="faults: the runs' stream deadline [ms]")
-    b.add_argument("--out", help="loop: run folder (default a temporary one)")
+    b.add_argument("--out", help="loop: run folder (default a temporary one); close-loop: output folder "
+                                 "(default runs/close_loop)")
     b.add_argument("--json")
-    b.add_argument("-n", type=int, default=5000, help="wrench calls to time")
-    b.add_argument("--models", help="control: folder of identified actuator_{1..6}.toml (default: shipped)")
+    b.add_argument("-n", "--n", type=int, default=None,
+                   help="model: wrench calls to time (5000); population: specimens (8)")
+    b.add_argument("--models", help="control: folder of identified actuator_{1..6}.toml (default: shipped); "
+                                    "a calibration.toml there is the controllers' sensor calibration")
+    b.add_argument("--calibration", help="control: sensor calibration file (docs/interfaces.md)")
     b.add_argument("--scenarios", help="control: comma list of scenario names (default: all)")
-    b.add_argument("--short", action="store_true", help="control: the short versions (as the test suite)")
+    b.add_argument("--short", action="store_true", help="control, close-loop: the short versions of the "
+                                                        "force-control scenarios (as the test suite)")
     b.add_argument("--effects", default="all", help="control: truth-plant effects, e.g. all, none, all,-drift")
     b.add_argument("--seed", type=int, default=0, help="control: seed of the plant's spread and noise")
+    b.add_argument("--source", choices=["control", "implant"], default="control",
+                   help="close-loop: the rig's recording the residual analysis reads (default control)")
     b.add_argument("--plot", help="control: folder for target-vs-measured plots")
     b.add_argument("--rt", action="store_true", help="loop: " + RT_HELP)
     b.add_argument("--router", action="store_true",
                    help="loop: every process in zenoh client mode through a router process (docs/interfaces.md)")
+    b.add_argument("--freq-hz", help="stability: comma list of load-cycle frequencies [Hz] at which the rendering "
+                                     "error is measured too (one more x1 run each; default: the files' own only)")
     b.add_argument("--modes", default="virtual,implant,wrench",
                    help="stability: comma list of the protocol modes to run (default all three)")
     b.set_defaults(func=cmd_bench)
 
-    dm = sub.add_parser("demo", help="the main job: a HIL run over Zenoh on the simulated rig (about a minute)")
-    dm.add_argument("--out", help="run folder (default runs/demo_wrench)")
-    dm.add_argument("--deadline-ms", type=float, default=300.0,
-                    help="stream deadline [ms]; the demo allows 300 ms: on a shared 2-core machine whole processes stall for 100-150 ms")
+    dm = sub.add_parser("demo", help="the main job: the C5-C6 model in the loop over Zenoh on the simulated rig, range of motion beside its statics and Moroney 1988 (about a minute)")
+    dm.add_argument("--out", help="run folder (default runs/demo)")
+    dm.add_argument("--deadline-ms", type=float, default=15.0,
+                    help="1 kHz stream deadline [ms] (safe hold within 20 ms, as a lab runs it); a shared or "
+                         "loaded machine that stalls whole processes needs more (docs/hil.md, \"The demo\")")
+    _live_options(dm)
     dm.set_defaults(func=cmd_demo)
 
     rn = sub.add_parser("run", help="a HIL run of a protocol over Zenoh")
@@ -706,13 +908,18 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--deadline-ms", type=float, default=15.0, help="1 kHz stream deadline [ms] (safe hold within 20 ms)")
     rn.add_argument("--rt", action="store_true", help=RT_HELP)
     rn.add_argument("--models", help="folder of identified actuator models the controller uses "
-                                     "(spinehil identify --out DIR; default the shipped ones)")
+                                     "(spinehil identify --out DIR; default the shipped ones; a "
+                                     "calibration.toml there is the controller's sensor calibration)")
+    rn.add_argument("--calibration", help="sensor calibration file the controller applies (docs/interfaces.md)")
+    rn.add_argument("--params", help="vertebra parameter set of the model node (name or TOML; default the "
+                                     "shipped one; spinehil residual --report writes an augmented one)")
+    _live_options(rn)
     rn.set_defaults(func=cmd_run)
 
     pl = sub.add_parser("platform", help="Stewart platform kinetostatics")
     pl.add_argument("action", choices=["check"])
     pl.add_argument("--layout", choices=["text_3_4", "table_3_5"], default=None,
-                    help="offset-angle layout (ARCHITECTURE.md item 4; default: the parameter file's)")
+                    help="offset-angle layout (open point 4, docs/open_points.md; default: the parameter file's)")
     pl.add_argument("--grid", type=int, default=7, help="grid points per pose axis (n^6 poses)")
     pl.add_argument("--json")
     pl.add_argument("--plot", help="folder for the workspace and manipulability plots")
@@ -720,9 +927,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rewrite platform_ctrl/params/wrench_capability.toml (the protocol loader's check)")
     pl.set_defaults(func=cmd_platform)
 
-    c = sub.add_parser("calibrate", help="calibrate the open points on the force cases")
+    c = sub.add_parser("calibrate", help="fit the open points (biofidelic set) on the Moroney cases")
     c.add_argument("dataset", choices=["moroney"])
-    c.add_argument("--out", help="calibration file to write (default: the shipped one)")
+    c.add_argument("--out", help="parameter set to write (default: the shipped biofidelic.toml)")
+    c.add_argument("--json", help="write the fit, residuals and identifiability as JSON")
     c.set_defaults(func=cmd_calibrate)
 
     cf = sub.add_parser("conformance", help="check a foreign rig, model or controller process against the HIL "
@@ -753,12 +961,39 @@ def build_parser() -> argparse.ArgumentParser:
     it.add_argument("--implant", choices=["elastomeric", "ball_socket"],
                     help="the model implant on the simulated rig (default: the protocol's specimen)")
     it.add_argument("--effects", default="all", help="plant effects (all, none, 'all,-drift', ...)")
-    it.add_argument("--json", help="write the report here")
+    it.add_argument("--models", help="folder of identified actuator models the controller uses (default: the "
+                                     "shipped ones; a calibration.toml there is its sensor calibration)")
+    it.add_argument("--calibration", help="sensor calibration file the controller applies (docs/interfaces.md)")
+    it.add_argument("--params", help="vertebra parameter set of the model node and the predictions "
+                                     "(name or TOML; default the shipped one)")
+    it.add_argument("--freq-hz", help="comma list of load-cycle frequencies [Hz], one run each (e.g. 0.5,0.1; "
+                                      "default: the protocol's own); the loads stay the protocol's")
+    it.add_argument("--cycles", type=int, help="cycles per load segment (default: the protocol's)")
+    it.add_argument("--json", help="write the report here (max_error_deg: per motion and frequency)")
     it.set_defaults(func=cmd_implant_test)
+
+    po = sub.add_parser("population", help="N virtual specimens from a parameter spread on Dask: Moroney "
+                                           "statics each, a protocol in lockstep each, corridors")
+    po.add_argument("protocol", nargs="?", default=None,
+                    help="a virtual- or implant-mode protocol (name or TOML); none: the statics only")
+    po.add_argument("--n", type=int, default=10, help="number of specimens (default 10)")
+    po.add_argument("--implant", choices=["elastomeric", "ball_socket"],
+                    help="run the protocol in implant mode with this implant (default: the protocol's mode and specimen)")
+    po.add_argument("--spread", default="population_spread",
+                    help="spread file (name in vertebra_model/params or TOML path)")
+    po.add_argument("--scheduler", help="address of a Dask scheduler, tcp://host:port (default: a local cluster)")
+    po.add_argument("--workers", type=int, default=2, help="local cluster: worker processes, 1 thread each (default 2)")
+    po.add_argument("--seed", type=int, default=0, help="seed of the specimens' sample (and the rig's noise)")
+    po.add_argument("--effects", default="all", help="plant effects of the simulated rig (all, none, ...)")
+    po.add_argument("--out", default="runs/population", help="folder for the table, corridors and plots")
+    po.set_defaults(func=cmd_population)
 
     rs = sub.add_parser("residual", help="find the residual between model and measured data, trace it to "
                                          "the effect the model lacks, add it, report before and after")
-    rs.add_argument("data", help="channel CSV, MCAP recording of this project or MATLAB .mat file")
+    rs.add_argument("data", nargs="?", help="channel CSV, MCAP recording of this project or MATLAB .mat file")
+    rs.add_argument("--table", choices=["table_4_2", "dmsp20"],
+                    help="instead of DATA, a measured static table against the actuator model: the thesis's "
+                         "Table 4.2 or the DMSP-20 force map (docs/residual.md, Real measurements)")
     rs.add_argument("--model", required=True, choices=["actuator", "platform", "vertebra"])
     rs.add_argument("--models", help="actuator: folder of actuator_N.toml or one file (default: the "
                                      "identified models); any model: an augmented model written by --report")
@@ -773,6 +1008,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     se = sub.add_parser("sensitivity", help="how far each open point moves the validation")
     se.add_argument("--facets", choices=["cylinder", "hyperellipsoid"], default="cylinder")
+    se.add_argument("--params", default=DEFAULT_SET, help="parameter set around which to vary")
     se.add_argument("--json")
     se.add_argument("--markdown")
     se.set_defaults(func=cmd_sensitivity)
@@ -794,11 +1030,47 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--table-4-2", action="store_true", help="fit the thesis's measured Table 4.2")
     idf.add_argument("--json", help="report file (default OUT/identification.json)")
     idf.set_defaults(func=cmd_identify)
+    _common_options(sub)
     return p
+
+
+# the --help examples of the main commands (argparse epilogs)
+EXAMPLES = {
+    "demo": ["spinehil demo", "spinehil demo --out runs/my_demo"],
+    "run": ["spinehil run pure_moment_flexext --mode virtual",
+            "spinehil run implant_siskey --implant elastomeric --out runs/siskey",
+            "spinehil run demo_wrench --models identified/   # the lab's own identified actuators"],
+    "validate": ["spinehil validate moroney", "spinehil validate moroney --facets cylinder --json moroney.json"],
+    "solve": ["spinehil solve --load Fz=-49,My=1.8 --json flexion.json"],
+    "bench": ["spinehil bench model", "spinehil bench control --short", "spinehil bench faults --json faults.json"],
+    "identify": ["spinehil identify --quick", "spinehil identify --all --out identified/",
+                 "spinehil identify --data psf.csv --steps-data steps.csv --out identified/"],
+    "residual": ["spinehil residual runs/demo/run.mcap --model actuator --report report/",
+                 "spinehil residual record.csv --model vertebra --json residual.json"],
+    "implant-test": ["spinehil implant-test", "spinehil implant-test implant_ball_socket --json ball.json"],
+    "population": ["spinehil population --n 20", "spinehil population implant_siskey --n 8 --implant elastomeric",
+                   "spinehil population --n 1000 --scheduler tcp://10.0.0.5:8786 --out runs/pop1000"],
+    "platform": ["spinehil platform check --json platform.json --plot plots/"],
+    "conformance": ["spinehil conformance rig --key-file run.key --json rig_conformance.json"],
+}
+
+
+def _common_options(sub: argparse._SubParsersAction) -> None:
+    """--quiet on every command, and the examples in each main command's --help."""
+    for name, sp in sub.choices.items():
+        try:
+            sp.add_argument("--quiet", action="store_true",
+                            help="no progress bars or progress lines (results are still printed)")
+        except argparse.ArgumentError:
+            pass                                  # the command declares its own --quiet
+        if name in EXAMPLES:
+            sp.formatter_class = argparse.RawDescriptionHelpFormatter
+            sp.epilog = "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES[name])
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    progress.set_quiet(getattr(args, "quiet", False))
     try:
         return args.func(args)
     except SpinehilError as exc:

@@ -71,95 +71,303 @@ def _instants(protocol, dt: float = 0.01) -> list[tuple[float, str, int]]:
     return sorted(out)
 
 
-def implant_test(protocol_name: str = "implant_siskey", implant: str | None = None, effects: str = "all",
-                 seed: int = 0, progress: bool = False) -> dict:
-    """Run ``protocol_name`` in implant mode (lockstep, simulated rig) and compare the
-    implant's motion and load share at the extremes with the static predictions."""
-    from platform_ctrl import kinetostatics as ks
-    from platform_ctrl.plant import Effects
-    from spinehil.hil.assembly import build
-    from spinehil.hil.lockstep import Lockstep
-    from spinehil.hil.protocol import load_protocol
-    from spinehil.hil.specimens import implant_name, implant_of
-    from vertebra_model.implants import implanted_equilibrium, intact_equilibrium
-    from vertebra_model.model import Segment
+def _time_keys(tbl: dict) -> list[str]:
+    """The keys of a segment table that are durations (duration, ramp, hold, return)."""
+    from spinehil.core.units import split_key
+    return [k for k in tbl if split_key(k)[0] in ("duration", "ramp", "hold", "return")]
 
-    proto = load_protocol(protocol_name)
-    inst = _instants(proto)
-    if not inst:
-        raise InputError(f"protocol {proto.name}: no phase moves a moment axis; nothing to compare")
-    name = implant_name(proto, implant)
-    rig_implant = implant_of(name=name)
-    ls = Lockstep(build("implant", proto, implant=rig_implant, effects=Effects.parse(effects), seed=seed))
-    R_0K5, p_0K5 = ls.model.R_0K5, ls.model.p_0K5
-    R_ref, p_ref = _c5_in_c6(np.concatenate([ls.ctrl.g.p_EE0, np.zeros(3)]), R_0K5, p_0K5)
-    samples = {}
-    todo = [int(round(t / ls.dt)) for t, _, _ in inst]
-    n_avg = max(1, int(round(LOAD_WINDOW_S / ls.dt)))
-    window = {k - i: k for k in todo for i in range(n_avg)}   # sample -> the instant it belongs to
-    sums: dict[int, np.ndarray] = {}
 
-    def tap(l):
-        if l.k not in window:
+def retimed(protocol_name: str, freq_hz: float | None = None, cycles: int | None = None):
+    """The protocol ``protocol_name`` with its load cycles at ``freq_hz`` [Hz] and ``cycles``
+    of each (None: as the file has them); its loads, preload and unload unchanged.
+
+    A ``cycle`` segment runs at ``freq_hz``; a ``repeat`` (the pure-moment protocols'
+    ramp-and-hold cycles) has every duration of its body scaled so that one repetition
+    lasts 1 / ``freq_hz``, and ``cycles`` repetitions. The result is checked as a file
+    is (rates, limits, capability): a frequency beyond what the rig renders is refused."""
+    import tomllib
+
+    from spinehil.core.units import split_key, to_si
+    from spinehil.hil import protocol as pr
+    proto = pr.load_protocol(protocol_name)            # the file as it is, checked
+    if freq_hz is None and cycles is None:
+        return proto
+    if freq_hz is not None and not (np.isfinite(freq_hz) and freq_hz > 0):
+        raise InputError(f"frequency {freq_hz!r} Hz: expected a positive number")
+    if cycles is not None and (int(cycles) != cycles or cycles < 1):
+        raise InputError(f"cycles {cycles!r}: expected a whole number >= 1")
+    path = pr.resolve_path(protocol_name)
+    tree = tomllib.loads(path.read_text())
+    moved = 0
+    for seg in tree.get("segment", []):
+        if seg.get("type") == "cycle":
+            if freq_hz is not None:
+                for k in [k for k in seg if split_key(k)[0] in ("frequency", "period")]:
+                    del seg[k]
+                seg["frequency [Hz]"] = float(freq_hz)
+            if cycles is not None:
+                seg["cycles"] = int(cycles)
+            moved += 1
+        elif seg.get("type") == "repeat":
+            if freq_hz is not None:
+                period = sum(to_si(float(b[k]), split_key(k)[1] or "s", "time", f"{path}: {k!r}")
+                             for b in seg["body"] for k in _time_keys(b))
+                for b in seg["body"]:
+                    for k in _time_keys(b):
+                        b[k] = b[k] / (period * freq_hz)
+            if cycles is not None:
+                seg["count"] = int(cycles)
+            moved += 1
+    if not moved:
+        raise InputError(f"protocol {proto.name}: no cycle or repeat segment to retime")
+    label = (f"{path} retimed ({'the file' if freq_hz is None else f'{freq_hz:g} Hz'}"
+             f"{'' if cycles is None else f', {cycles} cycles'})")
+    return pr._build(tree, label, proto.capability, path)
+
+
+def frequency_key(proto, freq_hz: float | None) -> str:
+    """The label of a run's frequency in ``max_error_deg``: ``freq_hz`` [Hz], else the
+    frequency of the protocol file's load cycles (a ``cycle`` segment's, a ``repeat``'s one
+    repetition a period; one for all of them), else 'protocol'."""
+    if freq_hz is not None:
+        return f"{freq_hz:g}"
+    import tomllib
+
+    from spinehil.core.units import split_key, to_si
+    if proto.path is None:
+        return "protocol"
+    found = set()
+    for seg in tomllib.loads(proto.path.read_text()).get("segment", []):
+        if seg.get("type") == "cycle":
+            for k, v in seg.items():
+                name, unit = split_key(k)
+                if name == "frequency":
+                    found.add(round(to_si(float(v), unit or "Hz", "frequency", k), 9))
+                elif name == "period":
+                    found.add(round(1.0 / to_si(float(v), unit or "s", "time", k), 9))
+        elif seg.get("type") == "repeat":
+            period = sum(to_si(float(b[k]), split_key(k)[1] or "s", "time", k)
+                         for b in seg.get("body", []) for k in _time_keys(b))
+            if period > 0:
+                found.add(round(1.0 / period, 9))
+    return f"{found.pop():g}" if len(found) == 1 else "protocol"
+
+
+def axis_name(j: int, moment: float) -> str:
+    """The motion a principal moment on axis j (AXES index) of sign ``moment`` drives."""
+    if AXES[j] == "My":
+        return "flexion" if moment > 0 else "extension"
+    return {"Mx": "lateral_bending", "Mz": "axial_rotation"}.get(AXES[j], AXES[j])
+
+
+def max_errors(rows: list[dict], key: str) -> dict:
+    """{axis: {key: largest |HIL - statics| [deg]}} over the extremes ``rows``."""
+    out: dict = {}
+    for r in rows:
+        a = axis_name(AXES.index(r["axis"]), r["moment_Nm"])
+        out.setdefault(a, {key: 0.0})
+        out[a][key] = max(out[a][key], float(r["error_deg"]))
+    return out
+
+
+def merge_errors(runs: list[dict]) -> dict:
+    """The ``max_error_deg`` of several runs (one per frequency) in one table."""
+    out: dict = {}
+    for res in runs:
+        for a, by_f in res["max_error_deg"].items():
+            out.setdefault(a, {}).update(by_f)
+    return out
+
+
+class ExtremeTap:
+    """What the rig measures at the protocol's moment extremes of a lockstep run: call it
+    after every tick (``Lockstep.run``'s ``on_tick``); :attr:`samples` maps each extreme's
+    sample index to the model's load, C5's motion on C6 (from the measured TCP pose) and
+    the load cells' wrench averaged over LOAD_WINDOW_S (implant mode: what the implant
+    holds)."""
+
+    def __init__(self, proto, ls):
+        self.inst = _instants(proto)
+        if not self.inst:
+            raise InputError(f"protocol {proto.name}: no phase moves a moment axis; nothing to compare")
+        self.R_0K5, self.p_0K5 = ls.model.R_0K5, ls.model.p_0K5
+        self.R_ref, self.p_ref = _c5_in_c6(np.concatenate([ls.ctrl.g.p_EE0, np.zeros(3)]),
+                                           self.R_0K5, self.p_0K5)
+        self.todo = [int(round(t / ls.dt)) for t, _, _ in self.inst]
+        self.n_avg = max(1, int(round(LOAD_WINDOW_S / ls.dt)))
+        self.window = {k - i: k for k in self.todo for i in range(self.n_avg)}
+        self.sums: dict[int, np.ndarray] = {}
+        self.samples: dict[int, dict] = {}
+        self.t_end = self.inst[-1][0] + 2 * ls.dt
+
+    def __call__(self, l) -> None:
+        from platform_ctrl import kinetostatics as ks
+        if l.k not in self.window:
             return
         c = l.ctrl
         R, p = ks.pose_matrix(c.pose)
         F_tcp = ks.wrench_of_leg_forces(c.g, R, p, c.meas.Q) - c.weight_wrench()
-        R65, p65 = _c5_in_c6(c.pose, R_0K5, p_0K5)
+        R65, p65 = _c5_in_c6(c.pose, self.R_0K5, self.p_0K5)
         F6, M6 = R.T @ F_tcp[:3], R.T @ F_tcp[3:]
-        w5 = np.concatenate([F6, M6 - np.cross(p65, F6)])          # implant on C5, about K5
-        sums[window[l.k]] = sums.get(window[l.k], 0.0) + w5 / n_avg
-        if l.k in todo:                                            # the window's last sample
-            samples[l.k] = {"load": l.model.load.copy(), "motion": _motion(R65, p65, R_ref, p_ref),
-                            "implant_wrench": sums[l.k], "fault": c.guard.reason}
-            if progress:
-                print(f"  t = {l.now:6.2f} s  sampled", flush=True)
+        w5 = np.concatenate([F6, M6 - np.cross(p65, F6)])          # on C5, about K5
+        k = self.window[l.k]
+        self.sums[k] = self.sums.get(k, 0.0) + w5 / self.n_avg
+        if l.k in self.todo:                                       # the window's last sample
+            self.samples[l.k] = {"load": l.model.load.copy(),
+                                 "motion": _motion(R65, p65, self.R_ref, self.p_ref),
+                                 "implant_wrench": self.sums[l.k], "fault": c.guard.reason}
+
+    def implant_rows(self, name: str, params=None) -> list[dict]:
+        """Implant mode: C5's rotation and the implant's load at each extreme against the
+        implanted segment's statics (tissues without disc + the implant ``name``, the error's
+        reference) and the intact segment's, at the same load; ``params``: the vertebra
+        parameter set (name, path or SegmentParams; default the shipped one)."""
+        from spinehil.hil.specimens import implant_of
+        from vertebra_model.implants import implanted_equilibrium, intact_equilibrium
+        from vertebra_model.model import Segment
+        from vertebra_model.parameters import load_params
+        sp = load_params(params) if params is not None and not hasattr(params, "ligaments") else params
+        tissues, intact = Segment(sp, disc=False), Segment(sp)
+        pred_implant = implant_of(name=name)
+        q_s = None
+        st = getattr(pred_implant, "initial_state", None)
+        unl = implanted_equilibrium(tissues, pred_implant, (np.zeros(3), np.zeros(3)), state=st)
+        q_i, st, prev = unl.q, unl.implant_state, unl.load
+        rows = []
+        for (t, phase, j), k in zip(self.inst, self.todo):
+            s = self.samples[k]
+            F, M = s["load"][:3], s["load"][3:]
+            e_i = implanted_equilibrium(tissues, pred_implant, (F, M), q_i, st, from_load=prev)
+            q_i, st, prev = e_i.q, e_i.implant_state, e_i.load
+            e_s = intact_equilibrium(intact, (F, M), q_s)
+            q_s = e_s.q
+            m_i = _motion(e_i.R, e_i.p, self.R_ref, self.p_ref)
+            m_s = _motion(e_s.R, e_s.p, self.R_ref, self.p_ref)
+            w_hil, w_imp, w_disc = s["implant_wrench"], e_i.shares[e_i.carrier], e_s.shares["disc"]
+            applied_M, comp = float(s["load"][j]), -float(F[2])
+
+            def share(w):
+                return {"compression_N": float(w[2]),
+                        "compression_share": float(w[2]) / comp if comp > 0 else None,
+                        "moment_Nm": float(-w[j]),
+                        "moment_share": float(-w[j]) / applied_M if abs(applied_M) > 1e-9 else None}
+            rows.append({
+                "t_s": t, "phase": phase, "axis": AXES[j], "moment_Nm": applied_M, "compression_N": comp,
+                "rotation_deg": {"hil": float(s["motion"][j]), "implanted_model": float(m_i[j]),
+                                 "intact_model": float(m_s[j])},
+                "error_deg": abs(float(s["motion"][j]) - float(m_i[j])),
+                "motion_hil": s["motion"].tolist(), "motion_implanted_model": m_i.tolist(),
+                "motion_intact_model": m_s.tolist(),
+                "implant_hil": share(w_hil), "implant_model": share(w_imp), "intact_disc": share(w_disc),
+            })
+        return rows
+
+    def virtual_rows(self, params=None) -> list[dict]:
+        """Virtual mode: C5's rotation at each extreme against the intact segment's statics
+        at the same load (what the model renders); ``params``: as :meth:`implant_rows`."""
+        from vertebra_model.implants import intact_equilibrium
+        from vertebra_model.model import Segment
+        from vertebra_model.parameters import load_params
+        sp = load_params(params) if params is not None and not hasattr(params, "ligaments") else params
+        seg, q, rows = Segment(sp), None, []
+        for (t, phase, j), k in zip(self.inst, self.todo):
+            s = self.samples[k]
+            e = intact_equilibrium(seg, (s["load"][:3], s["load"][3:]), q)
+            q = e.q
+            m = _motion(e.R, e.p, self.R_ref, self.p_ref)
+            rows.append({"t_s": t, "phase": phase, "axis": AXES[j], "moment_Nm": float(s["load"][j]),
+                         "compression_N": -float(s["load"][2]),
+                         "rotation_deg": {"hil": float(s["motion"][j]), "model": float(m[j])},
+                         "error_deg": abs(float(s["motion"][j]) - float(m[j])),
+                         "motion_hil": s["motion"].tolist(), "motion_model": m.tolist()})
+        return rows
+
+
+def virtual_test(protocol_name: str, effects: str = "all", seed: int = 0, freq_hz: float | None = None,
+                 cycles: int | None = None, hil_options: dict | None = None) -> dict:
+    """A virtual-mode protocol (the model renders the whole segment, nothing in the slot) in
+    lockstep: C5's rotation at the moment extremes against the segment's statics at the same
+    load; ``freq_hz``, ``cycles``: :func:`retimed`; ``hil_options``: as :func:`implant_test`."""
+    from platform_ctrl.plant import Effects
+    from spinehil.hil.assembly import build
+    from spinehil.hil.lockstep import Lockstep
+    proto = retimed(protocol_name, freq_hz, cycles)
+    if proto.mode != "virtual":
+        raise InputError(f"protocol {proto.name}: a {proto.mode}-mode protocol, not a virtual one")
+    hil_options = dict(hil_options or {})
+    ls = Lockstep(build("virtual", proto, effects=Effects.parse(effects), seed=seed, **hil_options))
+    tap = ExtremeTap(proto, ls)
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(tap.t_end, tap)
+    if ls.ctrl.guard.reason is not None:
+        raise InputError(f"the virtual run ended in the safe state: {ls.ctrl.guard.reason}")
+    rows = tap.virtual_rows(hil_options.get("params"))
+    key = frequency_key(proto, freq_hz)
+    return {"protocol": proto.name, "mode": "virtual", "effects": effects, "frequency": key,
+            "instants": rows, "max_error_deg": max_errors(rows, key)}
+
+
+def implant_test(protocol_name: str = "implant_siskey", implant: str | None = None, effects: str = "all",
+                 seed: int = 0, progress: bool = False, freq_hz: float | None = None,
+                 cycles: int | None = None, hil_options: dict | None = None, watch=None) -> dict:
+    """Run ``protocol_name`` in implant mode (lockstep, simulated rig) and compare the
+    implant's motion and load share at the extremes with the static predictions;
+    ``freq_hz``, ``cycles``: the protocol's cycles retimed (:func:`retimed`).
+    ``hil_options``: more of the run's assembly (:func:`spinehil.hil.assembly.build`: ``models``,
+    ``calibration``, ``params`` (also the predictions' tissues), ``rig_truth``,
+    ``rig_sensor_error``); ``watch(lockstep)``: called after every tick."""
+    from platform_ctrl.plant import Effects
+    from spinehil.hil.assembly import build
+    from spinehil.hil.lockstep import Lockstep
+    from spinehil.hil.specimens import implant_name, implant_of
+
+    proto = retimed(protocol_name, freq_hz, cycles)
+    if proto.mode != "implant":
+        raise InputError(f"protocol {proto.name}: a {proto.mode}-mode protocol, not an implant one")
+    name = implant_name(proto, implant)
+    rig_implant = implant_of(name=name)
+    hil_options = dict(hil_options or {})
+    ls = Lockstep(build("implant", proto, implant=rig_implant, effects=Effects.parse(effects), seed=seed,
+                        **hil_options))
+    tap = ExtremeTap(proto, ls)
+
+    def on_tick(l):
+        tap(l)
+        if watch is not None:
+            watch(l)
+        if progress and l.k in tap.todo:
+            print(f"  t = {l.now:6.2f} s  sampled", flush=True)
 
     ls.sup.arm()
     ls.sup.start(0.0)
-    ls.run(inst[-1][0] + 2 * ls.dt, tap)
+    ls.run(tap.t_end, on_tick)
     if ls.ctrl.guard.reason is not None:
         raise InputError(f"the implant run ended in the safe state: {ls.ctrl.guard.reason}")
 
-    tissues, intact = Segment(disc=False), Segment()
-    pred_implant = implant_of(name=name)
-    q_s = None
-    st = getattr(pred_implant, "initial_state", None)
-    unl = implanted_equilibrium(tissues, pred_implant, (np.zeros(3), np.zeros(3)), state=st)
-    q_i, st, prev = unl.q, unl.implant_state, unl.load
-    rows = []
-    for (t, phase, j), k in zip(inst, todo):
-        s = samples[k]
-        F, M = s["load"][:3], s["load"][3:]
-        e_i = implanted_equilibrium(tissues, pred_implant, (F, M), q_i, st, from_load=prev)
-        q_i, st, prev = e_i.q, e_i.implant_state, e_i.load
-        e_s = intact_equilibrium(intact, (F, M), q_s)
-        q_s = e_s.q
-        m_i, m_s = _motion(e_i.R, e_i.p, R_ref, p_ref), _motion(e_s.R, e_s.p, R_ref, p_ref)
-        w_hil, w_imp, w_disc = s["implant_wrench"], e_i.shares[e_i.carrier], e_s.shares["disc"]
-        applied_M, comp = float(s["load"][j]), -float(F[2])
-
-        def share(w):
-            return {"compression_N": float(w[2]),
-                    "compression_share": float(w[2]) / comp if comp > 0 else None,
-                    "moment_Nm": float(-w[j]),
-                    "moment_share": float(-w[j]) / applied_M if abs(applied_M) > 1e-9 else None}
-        rows.append({
-            "t_s": t, "phase": phase, "axis": AXES[j], "moment_Nm": applied_M, "compression_N": comp,
-            "rotation_deg": {"hil": float(s["motion"][j]), "implanted_model": float(m_i[j]),
-                             "intact_model": float(m_s[j])},
-            "motion_hil": s["motion"].tolist(), "motion_implanted_model": m_i.tolist(),
-            "motion_intact_model": m_s.tolist(),
-            "implant_hil": share(w_hil), "implant_model": share(w_imp), "intact_disc": share(w_disc),
-        })
-    rot_err = [abs(r["rotation_deg"]["hil"] - r["rotation_deg"]["implanted_model"]) for r in rows]
-    return {"protocol": proto.name, "implant": name, "effects": effects, "instants": rows,
-            "rotation_error_deg_max": float(max(rot_err)),
+    rows = tap.implant_rows(name, hil_options.get("params"))
+    key = frequency_key(proto, freq_hz)
+    return {"protocol": proto.name, "implant": name, "effects": effects, "frequency": key, "instants": rows,
+            "rotation_error_deg_max": float(max(r["error_deg"] for r in rows)),
+            "max_error_deg": max_errors(rows, key),
             "notes": "motion: C5 on C6 from the intact unloaded pose, K6 axes (mm, deg); implant load "
                      "from the load cells (legs' TCP wrench minus weight, averaged over the "
                      f"{1e3 * LOAD_WINDOW_S:.0f} ms up to the instant) on C5 about K5; shares: "
                      "the carrier's compression / applied compression and its moment about K5 on "
-                     "the principal axis / applied moment; models: static equilibria at the same load"}
+                     "the principal axis / applied moment; models: static equilibria at the same load; "
+                     "max_error_deg: the largest |HIL - implanted model| rotation per motion and "
+                     "frequency [Hz] of the load cycles"}
+
+
+def implant_tests(protocol_name: str = "implant_siskey", implant: str | None = None, effects: str = "all",
+                  seed: int = 0, freqs=(None,), cycles: int | None = None, progress: bool = False,
+                  hil_options: dict | None = None) -> dict:
+    """:func:`implant_test` at each frequency of ``freqs`` [Hz] (None: the protocol's own), one
+    lockstep run each: {"runs": [each run's result], "max_error_deg": {motion: {frequency: deg}}}."""
+    runs = [implant_test(protocol_name, implant, effects, seed, progress, freq_hz=f, cycles=cycles,
+                         hil_options=hil_options) for f in freqs]
+    return {"protocol": runs[0]["protocol"], "implant": runs[0]["implant"], "effects": effects,
+            "runs": runs, "max_error_deg": merge_errors(runs)}
 
 
 def format_implant_test(res: dict) -> str:
@@ -180,5 +388,7 @@ def format_implant_test(res: dict) -> str:
             f"{pc(r['intact_disc']['compression_share'])} %          "
             f"{pc(r['implant_hil']['moment_share'])} {pc(r['implant_model']['moment_share'])} "
             f"{pc(r['intact_disc']['moment_share'])} %")
-    lines.append(f"largest |HIL - implanted model| rotation: {res['rotation_error_deg_max']:.3f} deg")
+    lines.append(f"largest |HIL - implanted model| rotation: {res['rotation_error_deg_max']:.3f} deg; per motion "
+                 f"at {res['frequency']} Hz: " + ", ".join(f"{a} {v[res['frequency']]:.3f}"
+                                                          for a, v in res["max_error_deg"].items()))
     return "\n".join(lines)

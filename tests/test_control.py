@@ -247,3 +247,54 @@ def test_a_still_platform_read_by_16_bit_converters_is_not_a_frozen_sensor(model
     dead = Guard(models[:1], expect_noise=True)
     why = [dead.check(k * 1e-3, meas([100.0], [2.5e5], [0.0]), np.array([100.0])) for k in range(60)]
     assert why[40] is None and why[55] is not None and "stuck acquisition" in why[55]
+
+
+HYSTERESIS_AUGMENT = '''
+[[augment]]
+effect = "hysteresis"
+channel = "Q1"
+role = "output"
+"width [bar]" = 0.05
+coefficients = [4.0]
+
+[[augment]]
+effect = "hysteresis"
+channel = "Q1"
+role = "output"
+"width [m]" = 0.0003
+coefficients = [-8.0]
+'''
+
+
+def test_the_pressure_hysteresis_of_an_augmented_model_is_expected_by_the_force_loop(tmp_path):
+    """A residual-augmented actuator file's Dahl terms load (the width's unit says the input); the
+    improved controller expects the pressure's (a rising pressure reference: z_p -> +1, the pressure
+    aimed higher by amplitude / |dQ/dp|) and leaves the stroke's to its integral (docs/hil.md)."""
+    from platform_ctrl import IDENTIFIED_DIR
+    from platform_ctrl.actuator_model import ActuatorModel
+    from spinehil.core.errors import ParameterError
+    f = tmp_path / "actuator_1.toml"
+    f.write_text((IDENTIFIED_DIR / "actuator_1.toml").read_text() + HYSTERESIS_AUGMENT)
+    m = ActuatorModel.load(f)
+    assert m.force_hysteresis == (("pressure", pytest.approx(5e3), 4.0), ("stroke", pytest.approx(3e-4), -8.0))
+    plain = ActuatorModel.load(IDENTIFIED_DIR / "actuator_1.toml")
+    assert plain.force_hysteresis == ()
+    p_ref = {}
+    for name, model in (("plain", plain), ("augmented", m)):
+        c = ImprovedController([model])
+        meas = Measurement(Q=np.array([-150.0]), p=np.array([2.0e5]), s=np.array([0.0]),
+                           saturated=np.zeros((1, 3), bool), t=0.0)
+        for k in range(400):                       # the target pulls harder: the pressure rises
+            c.step(k * 1e-3, meas, np.array([-150.0 - 0.25 * k]))
+        p_ref[name] = c.p_ref[0]
+        if name == "augmented":
+            assert c.st[0, 7] == pytest.approx(1.0, abs=1e-6)           # z_p saturated, rising
+    dQdp = plain.dQdp_at(0.0, p_ref["plain"])
+    assert p_ref["augmented"] - p_ref["plain"] == pytest.approx(4.0 / -dQdp, rel=0.2)
+    bad = tmp_path / "bad" / "actuator_1.toml"
+    bad.parent.mkdir()
+    for text, words in ((HYSTERESIS_AUGMENT.replace('"width [bar]"', '"width [N]"'), "width"),
+                        (HYSTERESIS_AUGMENT.replace("coefficients = [4.0]", "coefficients = []"), "amplitude")):
+        bad.write_text((IDENTIFIED_DIR / "actuator_1.toml").read_text() + text)
+        with pytest.raises(ParameterError, match=words):
+            ActuatorModel.load(bad)

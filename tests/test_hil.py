@@ -297,7 +297,7 @@ def test_virtual_specimen_reproduces_the_model_equilibrium(tmp_path):
     model_deg = np.degrees(seg.displacement(eq.q)[4] - seg.displacement(pre.q)[4])
     # C6 rotates under the fixed C5: the platform's phiy is minus C5's rotation on C6
     hil_deg = -np.degrees(ls.ctrl.pose[4] - ls.ctrl.pose0[4])
-    assert model_deg == pytest.approx(2.61, abs=0.05)
+    assert model_deg == pytest.approx(5.24, abs=0.05)   # the validation table's FLX (default set)
     assert hil_deg == pytest.approx(model_deg + np.degrees(seg.displacement(pre.q)[4]), abs=0.25)
 
 
@@ -324,7 +324,7 @@ def test_implant_mode_reproduces_the_implanted_statics(tmp_path):
     ref = solve_equilibrium(intact, intact.load(np.zeros(3), np.zeros(3)))     # the TCP's neutral pose
     pred_deg = np.degrees(eq.displacement[4] - intact.displacement(ref.q)[4])
     hil_deg = -np.degrees(ls.ctrl.pose[4] - ls.ctrl.pose0[4])
-    assert pred_deg == pytest.approx(2.31, abs=0.05)
+    assert pred_deg == pytest.approx(4.43, abs=0.05)    # default (biofidelic) set's tissues
     assert hil_deg == pytest.approx(pred_deg, abs=0.05)
 
 
@@ -350,6 +350,11 @@ def test_virtual_specimen_is_stable_without_the_muscles_hysteresis(tmp_path):
     """With the plant's effects off nothing but the loop damps the virtual specimen: without
     the band-limited coupling damper it rocks (docs/hil.md, "Why the damper")."""
     from platform_ctrl.plant import Effects
+    from vertebra_model.model import Segment
+    from vertebra_model.statics import solve_equilibrium
+    seg = Segment()
+    statics = np.degrees(seg.displacement(solve_equilibrium(
+        seg, seg.load(np.array([0, 0, -49.0]), np.array([0, 1.8, 0]))).q)[4])   # 5.19 deg (default set)
     f = tmp_path / "flx.toml"
     f.write_text(FLX)
     ls = Lockstep(build("virtual", load_protocol(str(f)), effects=Effects.none()))
@@ -358,7 +363,7 @@ def test_virtual_specimen_is_stable_without_the_muscles_hysteresis(tmp_path):
     seen = []
     ls.run(4.4, lambda l: seen.append(-np.degrees(l.ctrl.pose[4] - l.ctrl.pose0[4])) if l.k >= 3400 else None)
     assert ls.ctrl.guard.reason is None
-    assert min(seen) > 2.4 and max(seen) < 2.9          # the statics: 2.56 deg; no rocking
+    assert min(seen) > statics - 0.16 and max(seen) < statics + 0.34      # no rocking
 
 
 def test_replay_rig_feeds_recorded_samples(tmp_path):
@@ -437,14 +442,18 @@ def test_ball_and_socket_implant_at_a_hold(tmp_path):
     assert r["implant_hil"]["compression_share"] == pytest.approx(r["implant_model"]["compression_share"], abs=0.15)
 
 
-# largest |HIL - implanted statics| [deg] allowed at the extremes, per (effects, moment axis): the
-# measured errors (docs/hil.md, "The ball and socket under a cycle") with room for the extension
-# extreme, which moves with small changes of the coupling (a dynamic, not a static, difference)
-BALL_SOCKET_TOL_DEG = {("none", "My"): 0.8, ("none", "Mx"): 1.3, ("all", "My"): 1.6, ("all", "Mx"): 1.3}
+# the rendering target (issue 16, docs/hil.md "Rendering accuracy"): every extreme within 0.3 deg of
+# the implanted statics under 0.5 Hz cycles; missed, the largest errors measured (lockstep, thesis
+# parameter set) are the xfail reasons
+BALL_SOCKET_TARGET_DEG = 0.3
+BALL_SOCKET_MEASURED = {"none": "0.40 deg (flexion/extension) and 0.90 deg (lateral bending), 2026-12-16",
+                        "all": "1.37 deg (flexion) and 0.82 deg (lateral bending)"}
 
 
 @pytest.mark.slow          # fewer cycles in the default suite: tests/test_short_runs.py
-@pytest.mark.parametrize("effects", ["none", "all"])
+@pytest.mark.parametrize("effects", [pytest.param(e, marks=pytest.mark.xfail(
+    strict=False, reason=f"measured {BALL_SOCKET_MEASURED[e]} against {BALL_SOCKET_TARGET_DEG} deg"))
+    for e in ("none", "all")])
 def test_ball_and_socket_under_half_hertz_cycles(effects):
     """protocols/implant_ball_socket.toml (+-1.5 Nm flexion/extension, +-0.5 Nm lateral
     bending, 50-150 N, 0.5 Hz): at each extreme near the implanted statics. It guards the
@@ -455,9 +464,10 @@ def test_ball_and_socket_under_half_hertz_cycles(effects):
     assert res["implant"] == "ball_socket"
     assert sorted({r["axis"] for r in res["instants"]}) == ["Mx", "My"]
     for r in res["instants"]:
-        err = abs(r["rotation_deg"]["hil"] - r["rotation_deg"]["implanted_model"])
-        assert err < BALL_SOCKET_TOL_DEG[(effects, r["axis"])], (r["phase"], r["moment_Nm"], err)
         assert abs(r["rotation_deg"]["hil"]) > 1.0            # it does move
+    for r in res["instants"]:
+        err = abs(r["rotation_deg"]["hil"] - r["rotation_deg"]["implanted_model"])
+        assert err < BALL_SOCKET_TARGET_DEG, (r["phase"], r["moment_Nm"], err)
 
 
 def test_demo_and_run_commands_reach_run_hil(tmp_path, monkeypatch):

@@ -5,20 +5,23 @@ import pytest
 
 from tests.conftest import fd_stiffness
 from vertebra_model.model import Segment
-from vertebra_model.parameters import load_params
+from vertebra_model.parameters import THESIS_SET, load_params
 
 QS = [np.array([1e-5, 2e-5, -3e-5, 0.01, -0.03, 0.02]),
       np.array([-1e-4, 3e-5, -1e-4, -0.02, 0.05, -0.01]),
       np.array([2e-4, -1e-4, 1e-4, 0.03, 0.02, 0.04])]
 
 
-def test_neutral_ligament_lengths_near_l0(segment):
-    ev = segment.evaluate(np.zeros(6))
-    assert np.all(np.abs(ev.ligament_strain) < 0.05), dict(zip(segment.lig_names, ev.ligament_strain))
+def test_neutral_ligament_lengths_near_l0():
+    """Table 2.6's l0 agree with the insertions at the neutral pose (thesis set; the default
+    set's l0 are fitted to neutral strains, tests/test_parameters.py)."""
+    seg = Segment(load_params(THESIS_SET))
+    ev = seg.evaluate(np.zeros(6))
+    assert np.all(np.abs(ev.ligament_strain) < 0.05), dict(zip(seg.lig_names, ev.ligament_strain))
 
 
 def test_plus_5_2_deg_would_overstretch_posterior_ligaments():
-    seg = Segment(load_params(overrides={"frames.phi_y_K6_K5 [deg]": 5.2}))
+    seg = Segment(load_params(THESIS_SET, overrides={"frames.phi_y_K6_K5 [deg]": 5.2}))
     eps = dict(zip(seg.lig_names, seg.evaluate(np.zeros(6)).ligament_strain))
     assert 0.25 < eps["FL"] < 0.45 and 0.25 < eps["ISL"] < 0.45
 

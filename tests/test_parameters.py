@@ -8,7 +8,44 @@ from vertebra_model import params_path
 from vertebra_model.parameters import load_params
 
 
-def test_default_set_is_si(params):
+def test_default_set_is_the_biofidelic_one(params):
+    assert params.name == "biofidelic"
+
+
+def test_biofidelic_set_differs_from_the_thesis_set_only_in_open_points(params):
+    """Every table value is the thesis's; l0 follows one neutral strain per ligament group,
+    and the plates touch at neutral (docs/vertebra_model.md, "The biofidelic set")."""
+    from vertebra_model.calibration import (
+        LIGAMENT_GROUPS,
+        neutral_facet_depth,
+        neutral_ligament_lengths,
+    )
+
+    thesis = load_params("de_jager_1996")
+    assert params.disc.__dict__ == thesis.disc.__dict__
+    assert params.o_K5 == pytest.approx(thesis.o_K5) and params.r_K6_K5 == pytest.approx(thesis.r_K6_K5)
+    L = neutral_ligament_lengths(params)
+    for group, names in LIGAMENT_GROUPS.items():
+        eps0 = {n: L[n] / next(g.l0 for g in params.ligaments if g.name == n) - 1 for n in names}
+        assert max(eps0.values()) - min(eps0.values()) < 1e-6, (group, eps0)
+        assert -0.15 <= min(eps0.values()) <= 0.05
+    for a, b in zip(params.ligaments, thesis.ligaments):
+        assert (a.eps_A, a.F_A, a.eps_B, a.F_B, a.eps_max, a.F_max) == (b.eps_A, b.F_A, b.eps_B, b.F_B,
+                                                                          b.eps_max, b.F_max)
+        assert np.array_equal(a.p_K5, b.p_K5) and np.array_equal(a.p_K6, b.p_K6)
+    for side in ("left", "right"):
+        for body in ("C5", "C6"):
+            f, g = params.facets[side][body], thesis.facets[side][body]
+            assert np.array_equal(f.centre, g.centre) and (f.a, f.b, f.c, f.radius) == (g.a, g.b, g.c, g.radius)
+    assert neutral_facet_depth(thesis) == pytest.approx(0.29e-3, abs=0.01e-3)
+    assert neutral_facet_depth(params) <= 1e-9  # touching (the file rounds the half-height to 1 nm)
+    h = params.facets["left"]["C5"].half_height
+    assert neutral_facet_depth(load_params(overrides={
+        f"facets.{s}.{b}.half_height [mm]": h * 1e3 + 1e-3 for s in ("left", "right") for b in ("C5", "C6")})) > 0
+
+
+def test_thesis_set_is_si():
+    params = load_params("de_jager_1996")
     assert params.name == "de_jager_1996"
     assert params.disc.k_x_plus == pytest.approx(62e3)            # 62 N/mm
     assert params.disc.k_phiy_plus == pytest.approx(0.21 * 180 / math.pi)  # Nm/deg -> Nm/rad

@@ -190,13 +190,20 @@ def test_platform_rig_starts_balanced_on_the_shaft():
     assert m.Q.shape == (6,) and np.all(np.isfinite(m.Q))
 
 
-def test_c5c6_model_as_the_specimen():
+@pytest.mark.parametrize("params", [
+    "de_jager_1996",
+    pytest.param("biofidelic", marks=pytest.mark.xfail(strict=False, reason=(
+        "its facets just touch at the unloaded pose, where the specimen's central-difference tangent "
+        "straddles the contact: the platform bounces (-1.8, -0.2, -3.2 mm at 150/200/300 ms) where the "
+        "free rig moves -0.2 mm")))])
+def test_c5c6_model_as_the_specimen(params):
     """The C5-C6 model between TCP and rack: its tangent is a stiffness (symmetric part
     positive definite) and pulling the legs moves the platform against it."""
     from platform_ctrl.plant import C5C6Specimen
     from vertebra_model.model import Segment
+    from vertebra_model.parameters import load_params
     rig0 = PlatformRig(effects=Effects.none())
-    spec = C5C6Specimen(Segment(), np.eye(3), rig0.g.p_EE0)
+    spec = C5C6Specimen(Segment(load_params(params)), np.eye(3), rig0.g.p_EE0)
     Ks = 0.5 * (spec.K + spec.K.T)
     assert np.all(np.linalg.eigvalsh(Ks) > 0)
     assert 1e5 < Ks[2, 2] < 2e6                      # axial: hundreds of N/mm (disc + facets)

@@ -17,7 +17,7 @@ SHIPPED = {"demo", "moroney_hil", "platform_fig5_6", "platform_fig5_8", "pure_mo
 # Largest rates each program may have [N/s, Nm/s], worked out by hand from the files:
 # ramps |dv|/duration, PT1 |dv|/T, sine 2 pi h f A, triangle 4 h f A.
 MAX_RATE = {
-    "demo": (49.0 / 3.0, 1.8 / 5.0),
+    "demo": (49.0 / 3.0, 1.8 / 2.0),
     "moroney_hil": (73.6 / 2.0, 1.8 / 2.0),
     "platform_fig5_6": (40.0 / 2.0, 0.0),
     "platform_fig5_8": (0.0, 2.0 / 2.0),
@@ -112,14 +112,18 @@ def _hold_value(p, phase_name):
 
 def test_demo_reaches_its_values(protocols):
     p = protocols["demo"]
-    assert 40.0 <= p.duration <= 50.0
+    assert 40.0 <= p.duration <= 55.0
     assert p.target(5.0) == pytest.approx([0, 0, -49.0, 0, 0, 0])
     assert p.target(1.5) == pytest.approx([0, 0, -24.5, 0, 0, 0])
     assert _hold_value(p, "flexion hold") == pytest.approx([0, 0, -49.0, 0, 1.8, 0])
     assert _hold_value(p, "extension hold") == pytest.approx([0, 0, -49.0, 0, -1.8, 0])
-    assert p.target(10.0)[4] == pytest.approx(1.8)     # ramp 5..10 s
-    assert p.target(7.5)[4] == pytest.approx(0.9)
-    assert p.principal_axes(12.0) == ("My",)
+    assert _hold_value(p, "lateral bending right hold") == pytest.approx([0, 0, -49.0, 1.8, 0, 0])
+    assert _hold_value(p, "lateral bending left hold") == pytest.approx([0, 0, -49.0, -1.8, 0, 0])
+    assert _hold_value(p, "axial rotation left hold") == pytest.approx([0, 0, -49.0, 0, 0, 1.8])
+    assert _hold_value(p, "axial rotation right hold") == pytest.approx([0, 0, -49.0, 0, 0, -1.8])
+    assert p.target(7.0)[4] == pytest.approx(1.8)     # ramp 5..7 s
+    assert p.target(6.0)[4] == pytest.approx(0.9)
+    assert p.principal_axes(8.0) == ("My",)
 
 
 def test_moroney_hil_holds_the_moroney_cases(protocols):
@@ -433,5 +437,5 @@ def test_docs_example_loads():
     w = p.targets(np.linspace(x.t_start, x.t_end, 2001))
     assert w[:, 2].max() == pytest.approx(-49.0) and w[:, 2].min() == pytest.approx(-149.0, abs=1e-6)
     demo = load_protocol("demo")
-    assert demo.duration == 46.0 and demo.phases[2] == ("flexion ramp", 5.0, 10.0)
-    assert np.allclose(demo.target(12.0), [0, 0, -49, 0, 1.8, 0])
+    assert demo.duration == 50.0 and demo.phases[2] == ("flexion ramp", 5.0, 7.0)
+    assert np.allclose(demo.target(8.0), [0, 0, -49, 0, 1.8, 0])

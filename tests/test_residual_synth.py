@@ -106,7 +106,7 @@ def test_hysteresis_follows_the_stroke_direction(model):
     assert np.allclose(res, truth["actuators"][1]["F_h"], atol=1e-9)
     assert np.abs(res).max() <= 15.0 + 1e-9
     v = np.gradient(ch["s1"], DT)
-    assert res[v > 2e-3].mean() > 10.0 and res[v < -2e-3].mean() < -10.0
+    assert res[v > 2e-3].mean() < -10.0 and res[v < -2e-3].mean() > 10.0     # it opposes the stroke
 
 
 def test_drift_warms_up_to_its_offset(model):

@@ -5,6 +5,8 @@ import pytest
 
 from spinehil.core.errors import InputError, SolverError
 from vertebra_model.dynamics import relax
+from vertebra_model.model import Segment
+from vertebra_model.parameters import THESIS_SET, load_params
 from vertebra_model.statics import load_curve, solve_equilibrium
 
 
@@ -31,11 +33,15 @@ def test_left_right_mirror_symmetry(segment, axis):
 
 
 def test_unloaded_equilibrium_is_reported(segment):
-    eq = solve_equilibrium(segment, segment.load([0, 0, 0], [0, 0, 0]))
+    # thesis set: the neutral pose is not an equilibrium (facets overlap, open point 9)
+    thesis = Segment(load_params(THESIS_SET))
+    eq = solve_equilibrium(thesis, thesis.load([0, 0, 0], [0, 0, 0]))
     assert eq.residual < 1e-9
-    # the neutral pose is not an equilibrium (facets overlap, open point 9)
     assert np.abs(eq.q).max() > 1e-5
-    assert np.abs(segment.displacement(eq.q)[:3]).max() < 1e-3
+    assert np.abs(thesis.displacement(eq.q)[:3]).max() < 1e-3
+    # default (biofidelic) set: facets touch without force, ligaments slack: neutral is one
+    eq = solve_equilibrium(segment, segment.load([0, 0, 0], [0, 0, 0]))
+    assert eq.residual < 1e-9 and np.abs(eq.q).max() < 1e-12
 
 
 def test_continuation_is_monotonic(segment):

@@ -141,6 +141,9 @@ class FacetPair:
         self.face6_sign = 1.0 if d @ self.R_K6_C6[:, 2] >= 0.0 else -1.0
         self.face5_sign = 1.0 if -d @ R5[:, 2] >= 0.0 else -1.0
 
+        # radius [m] of a ball about the C5 facet frame that holds the C5 shape (motion bounds)
+        self.bound5 = float(np.sqrt(self.r5 ** 2 + self.h5 ** 2) if model == "cylinder"
+                            else np.sqrt(body5.a ** 2 + body5.b ** 2 + body5.c ** 2))
         self.geo = np.concatenate([self.R_J_C5.ravel(), self.p_J_C5, self.R_K6_C6.ravel(),
                                    self.p_K6_C6, [self.face5_sign, self.face6_sign, self.h5,
                                                   self.h6, self.r5, self.r6]])
@@ -174,6 +177,25 @@ class FacetPair:
             return None
         # coal's normal points from C5 to C6; the force on C5 points back
         return depth, -c.normal, c.getNearestPoint1(), c.getNearestPoint2(), R5, p5
+
+    def collide_into(self, R5: np.ndarray, p5: np.ndarray, precise: bool, row: np.ndarray) -> bool:
+        """coal's collision at the world pose (R5, p5) of the C5 facet into a contact row of
+        :mod:`vertebra_model.kernels` (depth, coal's normal from C5 to C6, witness on C5; the
+        mode is the caller's). False, and the row untouched, when apart (the hot path of
+        :meth:`coal_contact`)."""
+        tf5, res = self.tf5, self.result
+        tf5.setTransform(R5, p5)
+        res.clear()
+        if not self.collide(tf5, self.tf6, self.request if precise else self.request_fast, res):
+            return False
+        c = res.getContact(0)
+        depth = -c.penetration_depth
+        if depth <= 0.0:
+            return False
+        row[kernels.C_DEPTH] = depth
+        row[kernels.C_N:kernels.C_N + 3] = c.normal
+        row[kernels.C_W5:kernels.C_W5 + 3] = c.getNearestPoint1()
+        return True
 
     def contact(self, R_J: np.ndarray, p_J: np.ndarray) -> ContactGeometry | None:
         """Full contact geometry at the world pose (R_J, p_J) of joint frame J; None if apart."""

@@ -17,13 +17,16 @@ import math
 import numpy as np
 from numba import njit
 
-from spinehil.core.spatial import bryant_angles, cross, skew
+from spinehil.core.errors import SolverError
+from spinehil.core.spatial import bryant_angles, cross, rot_x, rot_y, rot_z, skew
 
 # Layout of a row of the per-facet geometry array (constant per segment).
 G_RJ5, G_PJ5, G_R6, G_P6 = 0, 9, 12, 21          # R_J_C5 (9), p_J_C5 (3), R_K6_C6 (9), p_K6_C6 (3)
 G_S5, G_S6, G_H5, G_H6, G_R5, G_RR6 = 24, 25, 26, 27, 28, 29
 GEO_WIDTH = 30
-# Layout of a row of the per-facet contact input: mode, depth, coal normal (to C5), witness on C5.
+# Layout of a row of the per-facet contact input: mode, depth, normal, witness on C5. The normal
+# is coal's as coal gives it (from C5 to C6) in MODE_CYLINDER, the force's direction on C5 in
+# MODE_GIVEN.
 C_MODE, C_DEPTH, C_N, C_W5 = 0, 1, 2, 5
 CONTACT_WIDTH = 8
 MODE_NONE, MODE_CYLINDER, MODE_GIVEN = 0, 1, 2
@@ -42,6 +45,108 @@ def point_map(p):
     P[0, 0] = P[1, 1] = P[2, 2] = 1.0
     P[:, 3:] = -skew(p)
     return P
+
+
+
+# ----------------------------------------------------------------- small linear algebra
+# Explicit loops: numba sends `@` to BLAS, whose call costs more than a 3x3 or 6x6 product.
+
+@njit(cache=True)
+def dot3(a, b):
+    """a . b of two 3-vectors."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True)
+def mat_mul(A, B):
+    """A @ B of small matrices (m, k) x (k, n)."""
+    m, k = A.shape
+    n = B.shape[1]
+    out = np.zeros((m, n))
+    for i in range(m):
+        for j in range(n):
+            s = 0.0
+            for l in range(k):
+                s += A[i, l] * B[l, j]
+            out[i, j] = s
+    return out
+
+
+@njit(cache=True)
+def mat_vec(A, x):
+    """A @ x of a small matrix."""
+    m, k = A.shape
+    out = np.zeros(m)
+    for i in range(m):
+        s = 0.0
+        for l in range(k):
+            s += A[i, l] * x[l]
+        out[i] = s
+    return out
+
+
+@njit(cache=True)
+def mat_t_vec(A, x):
+    """A^T @ x of a small matrix."""
+    k, n = A.shape
+    out = np.zeros(n)
+    for j in range(n):
+        s = 0.0
+        for l in range(k):
+            s += A[l, j] * x[l]
+        out[j] = s
+    return out
+
+
+@njit(cache=True)
+def solve(A, b):
+    """(x, ok): A x = b by Gaussian elimination with partial pivoting (the algorithm of LAPACK's
+    gesv) for a small square A; ok False where a pivot is exactly zero (A singular)."""
+    n = A.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > abs(M[p, c]):
+                p = r
+        if M[p, c] == 0.0:
+            return x, False
+        if p != c:
+            for j in range(n):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            x[c], x[p] = x[p], x[c]
+        for r in range(c + 1, n):
+            f = M[r, c] / M[c, c]
+            if f != 0.0:
+                for j in range(c + 1, n):
+                    M[r, j] -= f * M[c, j]
+                x[r] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        s = x[c]
+        for j in range(c + 1, n):
+            s -= M[c, j] * x[j]
+        x[c] = s / M[c, c]
+    return x, True
+
+
+@njit(cache=True)
+def _rotate_flat(R, g, o):
+    """R @ G for the row-major 3x3 G stored in g[o:o + 9]."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = R[i, 0] * g[o + j] + R[i, 1] * g[o + 3 + j] + R[i, 2] * g[o + 6 + j]
+    return out
+
+
+@njit(cache=True)
+def _transform_flat(R, t, g, o):
+    """R @ g[o:o + 3] + t."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = R[i, 0] * g[o] + R[i, 1] * g[o + 1] + R[i, 2] * g[o + 2] + t[i]
+    return out
 
 
 # ----------------------------------------------------------------- force laws
@@ -117,6 +222,20 @@ def blend_offset(m, radius, C):
 # ----------------------------------------------------------------- cylinder facets
 
 @njit(cache=True)
+def _t3(x):
+    """A 3-vector as a tuple (numba keeps tuples in registers: no allocation)."""
+    return (x[0], x[1], x[2])
+
+
+@njit(cache=True)
+def _a3(x):
+    """A 3-tuple as an array."""
+    out = np.empty(3)
+    out[0], out[1], out[2] = x[0], x[1], x[2]
+    return out
+
+
+@njit(cache=True)
 def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
     """Force direction, depth, blended point and derivatives of one cylinder pair (2.3.2).
 
@@ -136,68 +255,99 @@ def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
     Returns (force_dir, point, dpoint (3, 6), dnormal (3, 6), sin_alpha,
     depth, depth normal, depth witness): d(depth) = -depth_normal . dx(witness).
     """
-    R5 = R @ geo[G_RJ5:G_RJ5 + 9].copy().reshape(3, 3)
-    p5 = R @ geo[G_PJ5:G_PJ5 + 3] + t
-    R6 = geo[G_R6:G_R6 + 9].copy().reshape(3, 3)
-    p6 = geo[G_P6:G_P6 + 3]
-    a5 = geo[G_S5] * R5[:, 2]
-    a6 = geo[G_S6] * R6[:, 2]
-    c = cross(a5, a6)
-    sin_alpha = math.sqrt(c @ c)
-    face5 = p5 + geo[G_H5] * a5
-    face6 = p6 + geo[G_H6] * a6
-    fc = 0.5 * (face5 + face6)
-    edge5 = abs(normal @ a6) >= abs(normal @ a5)
+    # the C5 facet pose R5 = R R_J5, p5 = R p_J5 + t: only its axis and centre are needed
+    g5 = geo[G_RJ5:G_RJ5 + 9]
+    gp = geo[G_PJ5:G_PJ5 + 3]
+    s5, s6, h5, h6 = geo[G_S5], geo[G_S6], geo[G_H5], geo[G_H6]
+    z5 = (R[0, 0] * g5[2] + R[0, 1] * g5[5] + R[0, 2] * g5[8],
+          R[1, 0] * g5[2] + R[1, 1] * g5[5] + R[1, 2] * g5[8],
+          R[2, 0] * g5[2] + R[2, 1] * g5[5] + R[2, 2] * g5[8])
+    p5 = (R[0, 0] * gp[0] + R[0, 1] * gp[1] + R[0, 2] * gp[2] + t[0],
+          R[1, 0] * gp[0] + R[1, 1] * gp[1] + R[1, 2] * gp[2] + t[1],
+          R[2, 0] * gp[0] + R[2, 1] * gp[1] + R[2, 2] * gp[2] + t[2])
+    a5 = (s5 * z5[0], s5 * z5[1], s5 * z5[2])
+    a6 = (s6 * geo[G_R6 + 2], s6 * geo[G_R6 + 5], s6 * geo[G_R6 + 8])
+    cx = a5[1] * a6[2] - a5[2] * a6[1]
+    cy = a5[2] * a6[0] - a5[0] * a6[2]
+    cz = a5[0] * a6[1] - a5[1] * a6[0]
+    sin_alpha = math.sqrt(cx * cx + cy * cy + cz * cz)
+    face5 = (p5[0] + h5 * a5[0], p5[1] + h5 * a5[1], p5[2] + h5 * a5[2])
+    face6 = (geo[G_P6] + h6 * a6[0], geo[G_P6 + 1] + h6 * a6[1], geo[G_P6 + 2] + h6 * a6[2])
+    fc = (0.5 * (face5[0] + face6[0]), 0.5 * (face5[1] + face6[1]), 0.5 * (face5[2] + face6[2]))
+    c56 = a6[0] * a5[0] + a6[1] * a5[1] + a6[2] * a5[2]
+    n = _t3(normal)
+    edge5 = (abs(n[0] * a6[0] + n[1] * a6[1] + n[2] * a6[2])
+             >= abs(n[0] * a5[0] + n[1] * a5[1] + n[2] * a5[2]))
     if edge5:                                           # C5's edge on C6's face
-        m = -a6 + (a6 @ a5) * a5                        # towards C6 in C5's face plane
+        m = (-a6[0] + c56 * a5[0], -a6[1] + c56 * a5[1], -a6[2] + c56 * a5[2])   # towards C6 in C5's face plane
         own, radius = face5, geo[G_R5]
-        other, other_axis, other_radius = face6, a6, geo[G_RR6]
-        force_dir = a6.copy()                           # C6's face normal is fixed
+        other, oa, other_radius = face6, a6, geo[G_RR6]
+        fd = a6                                         # C6's face normal is fixed
     else:                                               # C6's edge on C5's face
-        m = -a5 + (a5 @ a6) * a6                        # towards C5 in C6's face plane
+        m = (-a5[0] + c56 * a6[0], -a5[1] + c56 * a6[1], -a5[2] + c56 * a6[2])   # towards C5 in C6's face plane
         own, radius = face6, geo[G_RR6]
-        other, other_axis, other_radius = face5, a5, geo[G_R5]
-        force_dir = -a5
+        other, oa, other_radius = face5, a5, geo[G_R5]
+        fd = (-a5[0], -a5[1], -a5[2])
     # eq. 2.4 at the deepest rim point e, if it lies over the other face
-    sm = math.sqrt(m @ m)
-    e = own + radius * m / sm if sm > 1e-12 else own.copy()
-    lateral = (e - other) - ((e - other) @ other_axis) * other_axis
-    if lateral @ lateral <= other_radius * other_radius:
-        depth = (other - e) @ other_axis            # below the penetrated face
-        witness = e
+    sm = math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    if sm > 1e-12:
+        e = (own[0] + radius * m[0] / sm, own[1] + radius * m[1] / sm, own[2] + radius * m[2] / sm)
+    else:
+        e = own
+    d = (e[0] - other[0], e[1] - other[1], e[2] - other[2])
+    dd = d[0] * oa[0] + d[1] * oa[1] + d[2] * oa[2]
+    lat = (d[0] - dd * oa[0], d[1] - dd * oa[1], d[2] - dd * oa[2])
+    force_dir = _a3(fd)
+    if lat[0] * lat[0] + lat[1] * lat[1] + lat[2] * lat[2] <= other_radius * other_radius:
+        depth = ((other[0] - e[0]) * oa[0] + (other[1] - e[1]) * oa[1]
+                 + (other[2] - e[2]) * oa[2])                # below the penetrated face
+        witness = _a3(e)
         depth_normal = force_dir
     else:
         witness = witness.copy()
         depth_normal = normal.copy()
-    off, doff, beta, dbeta = blend_offset(m, radius, C)
-    point = fc + beta * (own - fc) + off
+    # eq. 2.6 (blend_offset): the offset r g(|m|) m and beta
+    if sm < 1e-9:
+        k_off, beta = radius * C, C * sm
+    else:
+        ex = math.exp(-C * sm)
+        k_off, beta = radius * ((1.0 - ex) / sm), 1.0 - ex
+    point = np.empty(3)
+    for i in range(3):
+        point[i] = fc[i] + beta * (own[i] - fc[i]) + k_off * m[i]
     dnormal = np.zeros((3, 6))
     if not tangent:
         return force_dir, point, dnormal, dnormal, sin_alpha, depth, depth_normal, witness
-    w_rot = -skew(a5)                                   # d(a5) = w_rot d(omega)
-    dfc = 0.5 * point_map(face5)                        # C6 is fixed
+    a5v, a6v, ownv, fcv, mv = _a3(a5), _a3(a6), _a3(own), _a3(fc), _a3(m)
+    off, doff, beta, dbeta = blend_offset(mv, radius, C)
+    w_rot = -skew(a5v)                                  # d(a5) = w_rot d(omega)
+    dfc = 0.5 * point_map(_a3(face5))                   # C6 is fixed
+    Mm = np.empty((3, 3))
     if edge5:
-        dm = (np.outer(a5, a6) + (a6 @ a5) * np.eye(3)) @ w_rot
+        for i in range(3):
+            for j in range(3):
+                Mm[i, j] = a5v[i] * a6v[j] + (c56 if i == j else 0.0)
         down = 2.0 * dfc
     else:
-        dm = (np.outer(a6, a6) - np.eye(3)) @ w_rot
+        for i in range(3):
+            for j in range(3):
+                Mm[i, j] = a6v[i] * a6v[j] - (1.0 if i == j else 0.0)
         down = np.zeros((3, 6))
-        dnormal[:, 3:] = skew(a5)                       # turns with C5's face
+        dnormal[:, 3:] = skew(a5v)                      # turns with C5's face
+    dm = mat_mul(Mm, w_rot)
     dm6 = np.zeros((3, 6))
     dm6[:, 3:] = dm
-    dpoint = dfc + beta * (down - dfc) + np.outer(own - fc, dbeta @ dm6) + doff @ dm6
+    gb = mat_t_vec(dm6, dbeta)                          # dbeta @ dm6
+    h = mat_mul(doff, dm6)
+    r = ownv - fcv
+    dpoint = np.empty((3, 6))
+    for i in range(3):
+        for j in range(6):
+            dpoint[i, j] = dfc[i, j] + beta * (down[i, j] - dfc[i, j]) + r[i] * gb[j] + h[i, j]
     return force_dir, point, dpoint, dnormal, sin_alpha, depth, depth_normal, witness
 
 
 # ----------------------------------------------------------------- assembly
-
-@njit(cache=True)
-def _matmul3(A, B, out, sign):
-    """out += sign * A @ B for 3x3 blocks (explicit loops: no BLAS call, no temporaries)."""
-    for i in range(3):
-        for j in range(3):
-            out[i, j] += sign * (A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j])
-
 
 @njit(cache=True)
 def add_point_force(w, D, p, f, A, wp, tangent):
@@ -207,18 +357,24 @@ def add_point_force(w, D, p, f, A, wp, tangent):
     point wp of C5); the arm moves with p: d(p x f) = -[f]x dp + [p]x df. In
     3x3 blocks: D += [[A, -A [wp]x], [[p]x A - [f]x, [f]x [p]x - [p]x A [wp]x]].
     """
-    w[:3] += f
-    w[3:] += cross(p, f)
+    w[0] += f[0]
+    w[1] += f[1]
+    w[2] += f[2]
+    w[3] += p[1] * f[2] - p[2] * f[1]
+    w[4] += p[2] * f[0] - p[0] * f[2]
+    w[5] += p[0] * f[1] - p[1] * f[0]
     if tangent:
         Sw, Sp, Sf = skew(wp), skew(p), skew(f)
-        ASw = np.zeros((3, 3))
-        _matmul3(A, Sw, ASw, 1.0)
-        D[:3, :3] += A
-        D[:3, 3:] -= ASw
-        _matmul3(Sp, A, D[3:, :3], 1.0)
-        D[3:, :3] -= Sf
-        _matmul3(Sf, Sp, D[3:, 3:], 1.0)
-        _matmul3(Sp, ASw, D[3:, 3:], -1.0)
+        ASw = mat_mul(A, Sw)
+        SpA = mat_mul(Sp, A)
+        SfSp = mat_mul(Sf, Sp)
+        SpASw = mat_mul(Sp, ASw)
+        for i in range(3):
+            for j in range(3):
+                D[i, j] += A[i, j]
+                D[i, 3 + j] -= ASw[i, j]
+                D[3 + i, j] += SpA[i, j] - Sf[i, j]
+                D[3 + i, 3 + j] += SfSp[i, j] - SpASw[i, j]
 
 
 @njit(cache=True)
@@ -256,7 +412,7 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
     (length, strain, force, failed) and facet (force, point, direction, sin
     alpha) outputs. Returns tau, K, the point-force wrench and the force scale.
     """
-    V = J @ v
+    V = mat_vec(J, v)
     v0, om = V[:3], V[3:]
     w = np.zeros(6)
     D = np.zeros((6, 6))
@@ -295,8 +451,11 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
                 if tangent:
                     u = np.array([ux, uy, uz])
                     P = np.array([px, py, pz])
-                    uu = np.outer(u, u)
-                    A = -(dF * uu + F / length * (np.eye(3) - uu))
+                    A = np.empty((3, 3))
+                    for r in range(3):
+                        for s in range(3):
+                            uu = u[r] * u[s]
+                            A[r, s] = -(dF * uu + F / length * ((1.0 if r == s else 0.0) - uu))
                     add_point_force(w, D, P, F * u, A, P, True)
                 else:
                     w[0] += fx
@@ -316,14 +475,14 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
             w5 = contacts[k, C_W5:C_W5 + 3]
             if mode == MODE_CYLINDER:
                 n, point, dpoint, dnormal, sin_alpha, depth, nu, w5 = cylinder_contact(
-                    R, t, geo[k], nu, depth, w5, law[4], tangent)
+                    R, t, geo[k], -nu, depth, w5, law[4], tangent)
             else:
                 n = given[k, 0:3].copy()
                 point = given[k, 3:6].copy()
                 dpoint = given[k, 6:24].copy().reshape(3, 6)
                 dnormal = given[k, 24:42].copy().reshape(3, 6)
                 sin_alpha = 0.0
-            u_rate = -(nu @ (v0 + cross(om, w5)))
+            u_rate = -dot3(nu, v0 + cross(om, w5))
             F, kc = contact_law(depth, u_rate, law[0], law[1], law[2], law[3])
             f = F * n
             fac_out[k, O_F] = F
@@ -334,8 +493,11 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
             w[:3] += f
             w[3:] += cross(point, f)
             if tangent:
-                du = -(nu @ point_map(w5))
-                top = kc * np.outer(n, du) + F * dnormal
+                du = -mat_t_vec(point_map(w5), nu)     # -(nu @ point_map(w5))
+                top = np.empty((3, 6))
+                for i in range(3):
+                    for j in range(6):
+                        top[i, j] = kc * n[i] * du[j] + F * dnormal[i, j]
                 D[:3] += top
                 Sf, Sp = skew(f), skew(point)
                 for i in range(3):
@@ -343,25 +505,49 @@ def tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig
                         D[3 + i, j] += (-(Sf[i, 0] * dpoint[0, j] + Sf[i, 1] * dpoint[1, j] + Sf[i, 2] * dpoint[2, j])
                                         + Sp[i, 0] * top[0, j] + Sp[i, 1] * top[1, j] + Sp[i, 2] * top[2, j])
     if load[0] > 0.5:
-        pL = R @ load[7:10] + t
+        pL = _transform_flat(R, t, load, 7)
         add_point_force(w, D, pL, load[1:4], np.zeros((3, 3)), pL, tangent)
         w[3:] += load[4:7]
-        scale += math.sqrt(load[1:4] @ load[1:4]) + math.sqrt(load[4:7] @ load[4:7]) / 0.01
-    tau += J.T @ w
+        scale += math.sqrt(dot3(load[1:4], load[1:4])) + math.sqrt(dot3(load[4:7], load[4:7])) / 0.01
+    tau += mat_t_vec(J, w)
     if tangent:
-        K += -(J.T @ (D @ J)) - jacobian_derivative_term(J, w)
+        K += -mat_mul(J.T, mat_mul(D, J)) - jacobian_derivative_term(J, w)
     return tau, K, w, scale
 
 
+# ----------------------------------------------------------------- kinematics of the disc joint
+
 @njit(cache=True)
-def joint_from_pose(R_K6_K5, p_K6_K5, R0, p_J_K5, p_D0):
-    """Disc joint frame pose (R_J, p_J) and coordinates q from the pose of K5 in K6."""
-    R_J = R_K6_K5 @ R0.T
-    p_J = p_K6_K5 - R_J @ p_J_K5
-    q = np.empty(6)
-    q[:3] = p_J - p_D0
-    q[3:] = bryant_angles(R_J)
-    return R_J, p_J, q
+def joint_jacobian(q, p_D0):
+    """WORLD joint Jacobian (6, 6) of the chain PX-PY-PZ-RX-RY-RZ at q (pinocchio's
+    getJointJacobian(..., WORLD) of the last joint): the spatial velocity of C5 about the K6
+    origin, [v_O; omega] = J qdot. The prismatic columns are the K6 axes; a revolute column is
+    [o x a; a] for its axis a (x, Rx y, Rx Ry z) through the joint origin o = p_D0 + q[:3]."""
+    J = np.zeros((6, 6))
+    J[0, 0] = J[1, 1] = J[2, 2] = 1.0
+    o0, o1, o2 = p_D0[0] + q[0], p_D0[1] + q[1], p_D0[2] + q[2]
+    cx, sx = math.cos(q[3]), math.sin(q[3])
+    cy, sy = math.cos(q[4]), math.sin(q[4])
+    axes = np.array([[1.0, 0.0, 0.0], [0.0, cx, sx], [sy, -sx * cy, cx * cy]])
+    for k in range(3):
+        a0, a1, a2 = axes[k, 0], axes[k, 1], axes[k, 2]
+        J[0, 3 + k] = o1 * a2 - o2 * a1
+        J[1, 3 + k] = o2 * a0 - o0 * a2
+        J[2, 3 + k] = o0 * a1 - o1 * a0
+        J[3, 3 + k], J[4, 3 + k], J[5, 3 + k] = a0, a1, a2
+    return J
+
+
+@njit(cache=True)
+def point_jacobian(J, p):
+    """The frame Jacobian of a C5 point p [m] in K6 axes (pinocchio's LOCAL_WORLD_ALIGNED):
+    [v_p; omega] = J_p qdot with v_p = v_O + omega x p, from the WORLD Jacobian J."""
+    Jp = J.copy()
+    for j in range(6):
+        Jp[0, j] += J[4, j] * p[2] - J[5, j] * p[1]
+        Jp[1, j] += J[5, j] * p[0] - J[3, j] * p[2]
+        Jp[2, j] += J[3, j] * p[1] - J[4, j] * p[0]
+    return Jp
 
 
 @njit(cache=True)
@@ -374,38 +560,199 @@ def facet_poses(R, t, geo):
     be asked; it is exact for cylinders and conservative otherwise.
     """
     n = geo.shape[0]
-    Rs = np.empty((n, 3, 3))
-    ps = np.empty((n, 3))
-    gaps = np.empty(n)
-    for k in range(n):
-        Rs[k] = R @ geo[k, G_RJ5:G_RJ5 + 9].copy().reshape(3, 3)
-        ps[k] = R @ geo[k, G_PJ5:G_PJ5 + 3] + t
-        R6 = geo[k, G_R6:G_R6 + 9].copy().reshape(3, 3)
-        a6 = geo[k, G_S6] * R6[:, 2]
-        cz = abs(a6[0] * Rs[k, 0, 2] + a6[1] * Rs[k, 1, 2] + a6[2] * Rs[k, 2, 2])
-        low5 = ps[k] @ a6 - (cz * geo[k, G_H5] + geo[k, G_R5] * math.sqrt(max(0.0, 1.0 - cz * cz)))
-        gaps[k] = low5 - (geo[k, G_P6:G_P6 + 3] @ a6 + geo[k, G_H6])
-    return Rs, ps, gaps
+    rows = np.empty((n, 13))
+    _facet_poses_into(R, t, geo, rows)
+    return rows[:, :9].copy().reshape(n, 3, 3), rows[:, 9:12].copy(), rows[:, 12].copy()
 
 
 @njit(cache=True)
-def pose_and_facets(R_K6_K5, p_K6_K5, R0, p_J_K5, p_D0, geo):
-    """:func:`joint_from_pose` and :func:`facet_poses` in one call (HIL hot path)."""
-    R_J, p_J, q = joint_from_pose(R_K6_K5, p_K6_K5, R0, p_J_K5, p_D0)
-    Rs, ps, gaps = facet_poses(R_J, p_J, geo)
-    return R_J, p_J, q, Rs, ps, gaps
+def _facet_poses_into(R, t, geo, rows):
+    """:func:`facet_poses` into per-facet rows (R5 row-major 0:9, p5 9:12, gap 12)."""
+    for k in range(geo.shape[0]):
+        g = geo[k]
+        f = rows[k]
+        for i in range(3):
+            for j in range(3):
+                f[3 * i + j] = R[i, 0] * g[G_RJ5 + j] + R[i, 1] * g[G_RJ5 + 3 + j] + R[i, 2] * g[G_RJ5 + 6 + j]
+            f[9 + i] = R[i, 0] * g[G_PJ5] + R[i, 1] * g[G_PJ5 + 1] + R[i, 2] * g[G_PJ5 + 2] + t[i]
+        s6 = g[G_S6]
+        a60, a61, a62 = s6 * g[G_R6 + 2], s6 * g[G_R6 + 5], s6 * g[G_R6 + 8]
+        cz = abs(a60 * f[2] + a61 * f[5] + a62 * f[8])
+        low5 = ((f[9] * a60 + f[10] * a61 + f[11] * a62)
+                - (cz * g[G_H5] + g[G_R5] * math.sqrt(max(0.0, 1.0 - cz * cz))))
+        f[12] = low5 - ((g[G_P6] * a60 + g[G_P6 + 1] * a61 + g[G_P6 + 2] * a62) + g[G_H6])
+
+
+# ----------------------------------------------------------------- the packed hot path
+#
+# A compiled call costs ~0.1 us per array argument (and more per array returned), which at
+# ~20 arguments was a tenth of the HIL wrench. So the segment's constants travel as one 2-D
+# array and its scratch (the pose, the facet poses and contact rows, the outputs) as another,
+# each block a range of rows (a reshape costs ~0.1 us in compiled code, a slice nothing);
+# Segment keeps NumPy views into both under its usual names, so what writes one writes the other.
+
+# Per-facet record of the last separation coal reported: distance lower bound [m] (0: none),
+# the C5 facet's rotation (9, row-major) and position (3) then.
+SEP_WIDTH = 13
+# The separation a coal distance bound must keep beyond the motion since (100x the GJK tolerance).
+SEP_MARGIN_M = 1e-6
+# Row layout of the constants (width GEO_WIDTH): 0 (n_l, n_f); 1 p_J_K5 0:3, p_D0 3:6, use 6:9,
+# lig_par 9:12, law 12:17; 2-4 R0 0:3, disc_k 3:9; then a row per ligament (P_J 0:3, P_K6 3:6,
+# l0 6, eps 7:11, F 11:15), a geo row per facet, a row per facet (bound5 0, plane 1).
+_LIG = 5
+
+
+def pack_constants(R0, p_J_K5, p_D0, use, disc_k, lig_par, law, lig_PJ, lig_P6, lig_l0, lig_E, lig_F,
+                   geo, bound5, plane) -> np.ndarray:
+    """The segment's constants as one array (the layout :func:`constants` reads)."""
+    n_l, n_f = len(lig_l0), len(geo)
+    c = np.zeros((_LIG + n_l + 2 * n_f, GEO_WIDTH))
+    c[0, :2] = n_l, n_f
+    c[1, 0:3], c[1, 3:6], c[1, 6:9], c[1, 9:12], c[1, 12:17] = p_J_K5, p_D0, use, lig_par, law
+    c[2:5, 0:3], c[2:5, 3:9] = R0, disc_k
+    L = c[_LIG:_LIG + n_l]
+    L[:, 0:3], L[:, 3:6], L[:, 6], L[:, 7:11], L[:, 11:15] = lig_PJ, lig_P6, lig_l0, lig_E, lig_F
+    c[_LIG + n_l:_LIG + n_l + n_f] = geo
+    c[_LIG + n_l + n_f:, 0], c[_LIG + n_l + n_f:, 1] = bound5, plane
+    return c
 
 
 @njit(cache=True)
-def hil_wrench(twist, has_twist, J_K5, q, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F,
-               lig_par, law, contacts, geo, given, load, lig_out, fac_out):
-    """The HIL wrench in one call: joint rates from the twist at K5 (J_K5 qdot = twist),
-    :func:`tissue_forces`, and the wrench about K5 in K6 axes (J_K5^T w = tau).
+def constants(c):
+    """Views into the packed constants: (R0, p_J_K5, p_D0, use, disc_k, lig_par, law, lig_PJ,
+    lig_P6, lig_l0, lig_E, lig_F, geo, bound5, plane). bound5: per facet the radius [m] of a
+    ball about the C5 facet frame that holds its shape; plane: 1 where the plane gap of
+    :func:`facet_poses` proves separation (cylinders)."""
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    L = c[_LIG:_LIG + n_l]
+    o = _LIG + n_l
+    return (c[2:5, 0:3], c[1, 0:3], c[1, 3:6], c[1, 6:9], c[2:5, 3:9], c[1, 9:12], c[1, 12:17],
+            L[:, 0:3], L[:, 3:6], L[:, 6], L[:, 7:11], L[:, 11:15], c[o:o + n_f],
+            c[o + n_f:o + 2 * n_f, 0], c[o + n_f:o + 2 * n_f, 1])
 
-    J_K5: pinocchio's LOCAL_WORLD_ALIGNED frame Jacobian of K5; J: the WORLD
-    joint Jacobian the assembly works with.
-    """
-    v = np.linalg.solve(J_K5, twist) if has_twist else np.zeros(6)
-    tau = tissue_forces(q, v, J, R, t, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, lig_par,
+
+# Row layout of the scratch (width 42): 0-2 R_J 0:3, row 0 p_J 3:6 and q 6:12; a row per facet
+# (R5 0:9, p5 9:12, distance bound 12, separation record 13:26); the contact rows, the given
+# rows, the facet outputs, a row per ligament (its outputs 0:4).
+_SCRATCH_WIDTH = 42
+
+
+def scratch_size(n_l: int, n_f: int) -> tuple[int, int]:
+    """Shape of the scratch array of a segment with n_l ligaments and n_f facet pairs."""
+    return 3 + 4 * n_f + n_l, _SCRATCH_WIDTH
+
+
+@njit(cache=True)
+def scratch(wk, n_l, n_f):
+    """Views into the scratch: (R_J (3, 3), p_J, q, facet rows (n_f: R5 0:9, p5 9:12, bound 12),
+    separations (n_f, SEP_WIDTH), contacts (n_f, CONTACT_WIDTH), given (n_f, 42), ligament
+    outputs (n_l, 4), facet outputs (n_f, FACET_OUT_WIDTH))."""
+    o = 3 + n_f
+    return (wk[0:3, 0:3], wk[0, 3:6], wk[0, 6:12], wk[3:o], wk[3:o, 13:13 + SEP_WIDTH],
+            wk[o:o + n_f, 0:CONTACT_WIDTH], wk[o + n_f:o + 2 * n_f, 0:42],
+            wk[o + 3 * n_f:o + 3 * n_f + n_l, 0:4], wk[o + 2 * n_f:o + 3 * n_f, 0:FACET_OUT_WIDTH])
+
+
+@njit(cache=True)
+def _facets_and_bounds(R_J, p_J, geo, bound5, plane, rows, sep, use_separations):
+    """The C5 facet poses at the joint pose into the facet rows and, per facet, a lower bound
+    of the distance between the facets (positive: apart, coal need not be asked): the plane
+    gap of :func:`facet_poses` (cylinders) and, with ``use_separations``, the last separation
+    coal reported less the farthest any point of the C5 shape has moved since, less
+    SEP_MARGIN_M (distance is 1-Lipschitz in the motion; a point at radius rho moves by at most
+    |dp| + rho |R - R_then|_2, and |R - R_then|_2 = |R - R_then|_F / sqrt(2) for rotations)."""
+    _facet_poses_into(R_J, p_J, geo, rows)
+    for k in range(geo.shape[0]):
+        f = rows[k]
+        best = f[12] if plane[k] > 0.5 else -np.inf
+        d = sep[k, 0]
+        if use_separations and d > 0.0:
+            dR = 0.0
+            for i in range(9):
+                x = f[i] - sep[k, 1 + i]
+                dR += x * x
+            dp = 0.0
+            for i in range(3):
+                x = f[9 + i] - sep[k, 10 + i]
+                dp += x * x
+            bound = d - (math.sqrt(dp) + bound5[k] * math.sqrt(0.5 * dR)) - SEP_MARGIN_M
+            if bound > best:
+                best = bound
+        f[12] = best
+
+
+@njit(cache=True)
+def prepare_pose(R_K6_K5, p_K6_K5, twist, c, wk, use_separations):
+    """HIL hot path, before coal: from the pose of K5 in K6 (and its twist) the joint pose and
+    coordinates, the facet poses and distance bounds into the scratch. False (and nothing
+    written) if the pose or twist is not finite."""
+    s = 0.0
+    for i in range(3):
+        s += p_K6_K5[i] + twist[i] + twist[3 + i]
+        for j in range(3):
+            s += R_K6_K5[i, j]
+    if not math.isfinite(s):
+        return False
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    (R0, p_J_K5, p_D0, use, disc_k, lig_par, law, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, geo,
+     bound5, plane) = constants(c)
+    R_J, p_J, q, rows, sep = scratch(wk, n_l, n_f)[:5]
+    for i in range(3):               # the joint frame: R_J = R_K6_K5 R0^T, p_J = p - R_J p_J_K5
+        for j in range(3):
+            R_J[i, j] = R_K6_K5[i, 0] * R0[j, 0] + R_K6_K5[i, 1] * R0[j, 1] + R_K6_K5[i, 2] * R0[j, 2]
+    for i in range(3):
+        p_J[i] = p_K6_K5[i] - (R_J[i, 0] * p_J_K5[0] + R_J[i, 1] * p_J_K5[1] + R_J[i, 2] * p_J_K5[2])
+        q[i] = p_J[i] - p_D0[i]
+    q[3:] = bryant_angles(R_J)
+    _facets_and_bounds(R_J, p_J, geo, bound5, plane, rows, sep, use_separations)
+    return True
+
+
+@njit(cache=True)
+def prepare_q(qin, c, wk, use_separations):
+    """Statics path, before coal: the joint pose at coordinates q (pinocchio's forward
+    kinematics of the chain: p_J = p_D0 + q[:3], R_J = Rx Ry Rz), the facet poses and bounds."""
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    (R0, p_J_K5, p_D0, use, disc_k, lig_par, law, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, geo,
+     bound5, plane) = constants(c)
+    R_J, p_J, q, rows, sep = scratch(wk, n_l, n_f)[:5]
+    q[:] = qin
+    R_J[:] = mat_mul(mat_mul(rot_x(qin[3]), rot_y(qin[4])), rot_z(qin[5]))
+    for i in range(3):
+        p_J[i] = p_D0[i] + qin[i]
+    _facets_and_bounds(R_J, p_J, geo, bound5, plane, rows, sep, use_separations)
+
+
+@njit(cache=True)
+def assemble(v, load, tangent, c, wk):
+    """After coal: :func:`tissue_forces` at the scratch's pose with the joint Jacobian; returns
+    (tau, K, point-force wrench, force scale, J)."""
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    (R0, p_J_K5, p_D0, use, disc_k, lig_par, law, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, geo,
+     bound5, plane) = constants(c)
+    R_J, p_J, q, rows, sep, contacts, given, lig_out, fac_out = scratch(wk, n_l, n_f)
+    J = joint_jacobian(q, p_D0)
+    tau, K, w, scale = tissue_forces(q, v, J, R_J, p_J, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F,
+                                     lig_par, law, contacts, geo, given, load, tangent, lig_out, fac_out)
+    return tau, K, w, scale, J
+
+
+@njit(cache=True)
+def hil_wrench(twist, has_twist, p_K6_K5, c, wk):
+    """After coal, the HIL wrench: joint rates from the twist at K5 (J_K5 qdot = twist),
+    :func:`tissue_forces`, and the wrench about K5 in K6 axes (J_K5^T w = tau), with J_K5 the
+    frame Jacobian of K5 (:func:`point_jacobian`)."""
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    (R0, p_J_K5, p_D0, use, disc_k, lig_par, law, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, geo,
+     bound5, plane) = constants(c)
+    R_J, p_J, q, rows, sep, contacts, given, lig_out, fac_out = scratch(wk, n_l, n_f)
+    J = joint_jacobian(q, p_D0)
+    J_K5 = point_jacobian(J, p_K6_K5)
+    v = solve(J_K5, twist)[0] if has_twist else np.zeros(6)
+    load = np.zeros(10)
+    tau = tissue_forces(q, v, J, R_J, p_J, use, disc_k, lig_PJ, lig_P6, lig_l0, lig_E, lig_F, lig_par,
                         law, contacts, geo, given, load, False, lig_out, fac_out)[0]
-    return np.linalg.solve(J_K5.T, tau)
+    w_K5 = solve(J_K5.T.copy(), tau)[0]
+    if not math.isfinite(w_K5.sum()):
+        raise SolverError("wrench: a non-finite result (coal's contact geometry failed at this pose)")
+    return w_K5

@@ -17,7 +17,6 @@ world joint Jacobian J, and the tangent stiffness is analytic (see
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,12 +184,25 @@ class Segment:
                                   p.toe_strain])
         c = p.contact
         self._law = np.array([c.k_quadratic, c.u_transition, c.k_linear, c.b_f, c.blending_C])
-        n_f = len(self.facet_pairs)
-        self._geo = np.array([pair.geo for pair in self.facet_pairs]).reshape(n_f, kernels.GEO_WIDTH)
-        self._contacts = np.zeros((n_f, kernels.CONTACT_WIDTH))
-        self._given = np.zeros((n_f, 42))
-        self._lig_out = np.zeros((len(self.lig_l0), 4))
-        self._fac_out = np.zeros((n_f, kernels.FACET_OUT_WIDTH))
+        n_f, n_l = len(self.facet_pairs), len(self.lig_l0)
+        geo = np.array([pair.geo for pair in self.facet_pairs]).reshape(n_f, kernels.GEO_WIDTH)
+        # The compiled hot path takes the constants as one flat vector and the scratch as another
+        # (kernels.constants, kernels.scratch); the attributes below are views into them.
+        self._const = kernels.pack_constants(
+            self.R0, self.p_J_K5, self.p_D0, self._use_arr, self._disc_k, self._lig_par, self._law,
+            self.lig_P_J, self.lig_P_K6, self.lig_l0, self.lig_curves.eps, self.lig_curves.F, geo,
+            [pair.bound5 for pair in self.facet_pairs], [facets == "cylinder"] * n_f)
+        (self.R0, self.p_J_K5, self.p_D0, _, self._disc_k, self._lig_par, self._law, self.lig_P_J,
+         self.lig_P_K6, self.lig_l0, self.lig_curves.eps, self.lig_curves.F, self._geo, _, _) = \
+            kernels.constants(self._const)
+        self._work = np.zeros(kernels.scratch_size(n_l, n_f))
+        (self._R_J, self._p_J, self._q, rows, self._sep, self._contacts, self._given, self._lig_out,
+         self._fac_out) = kernels.scratch(self._work, n_l, n_f)
+        self._R5s, self._p5s, self._gaps = rows[:, 0:9].reshape(n_f, 3, 3), rows[:, 9:12], rows[:, 12]
+        assert np.shares_memory(self._R5s, self._work)
+        # skip coal while the last separation it reported, less the motion since, proves a facet
+        # pair apart (kernels._facets_and_bounds); False: ask coal whenever no plane proves it
+        self.separation_bounds = True
         self._no_load = np.zeros(10)
         self._zero6 = np.zeros(6)
         self._fid_K5 = self.model.getFrameId("K5")
@@ -249,14 +261,10 @@ class Segment:
         """
         q = np.asarray(q, dtype=float)
         v = self._zero6 if v is None else np.asarray(v, dtype=float)
-        model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q)
-        M = data.oMi[self.jid]
-        R, t = M.rotation, M.translation
-        J = pin.getJointJacobian(model, data, self.jid, pin.ReferenceFrame.WORLD)
-        tau, K, w, scale = self._forces(q, v, J, R, t, tangent, load)
+        pin.computeJointJacobians(self.model, self.data, q)    # self.data follows q, as always
+        tau, K, w, scale, J = self._forces(q, v, tangent, load)
         return Evaluation(q=q, v=v, tau=tau, tau_disc=self._tau_disc(q, v), stiffness=K if tangent else None,
-                          J=J, R_J=R, p_J=t, wrench_points=w,
+                          J=J, R_J=self._R_J.copy(), p_J=self._p_J.copy(), wrench_points=w,
                           ligament_length=self._lig_out[:, 0].copy(),
                           ligament_strain=self._lig_out[:, 1].copy(),
                           ligament_force=self._lig_out[:, 2].copy(),
@@ -269,11 +277,7 @@ class Segment:
 
         The lean path of the Newton solver: no :class:`Evaluation` is built.
         """
-        model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q)
-        M = data.oMi[self.jid]
-        J = pin.getJointJacobian(model, data, self.jid, pin.ReferenceFrame.WORLD)
-        tau, K, _, scale = self._forces(q, self._zero6, J, M.rotation, M.translation, tangent, load_row)
+        tau, K, _, scale, _ = self._forces(q, self._zero6, tangent, load_row)
         return tau, K, scale
 
     def _tau_disc(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -281,38 +285,42 @@ class Segment:
             return np.zeros(6)
         return kernels.disc_force(q, v, self._disc_k[0], self._disc_k[1], self._disc_k[2])[0]
 
-    def _forces(self, q, v, J, R, t, tangent, load, precise=True):
-        """coal contacts, then the compiled assembly (kernels.tissue_forces)."""
-        self._coal_contacts(R, t, *kernels.facet_poses(R, t, self._geo), precise)
+    def _forces(self, q, v, tangent, load, precise=True):
+        """Joint pose and facet poses (compiled), coal contacts, then the compiled assembly
+        (kernels.tissue_forces): (tau, K, point-force wrench, force scale, J)."""
+        kernels.prepare_q(q, self._const, self._work, self.separation_bounds)
+        self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
         load_row = self._no_load if load is None else (load if isinstance(load, np.ndarray) else load.row)
-        return kernels.tissue_forces(
-            q, v, J, R, t, self._use_arr, self._disc_k, self.lig_P_J, self.lig_P_K6, self.lig_l0,
-            self.lig_curves.eps, self.lig_curves.F, self._lig_par, self._law, self._contacts,
-            self._geo, self._given, load_row, tangent, self._lig_out, self._fac_out)
+        return kernels.assemble(v, load_row, tangent, self._const, self._work)
 
     def _coal_contacts(self, R, t, R5s, p5s, gaps, precise):
-        """Fill the per-facet contact rows from coal (and the hyperellipsoid refinement)."""
+        """Fill the per-facet contact rows from coal (and the hyperellipsoid refinement).
+
+        gaps: per facet a lower bound of the distance between the facets [m]; where it is
+        positive the pair is apart and coal is not asked. Where coal finds a pair apart, its
+        distance bound and the C5 facet's pose are kept for the next bounds.
+        """
         if not self._use["facets"]:
             return
         contacts, given = self._contacts, self._given
         cylinder = self.facet_model == "cylinder"
         for k, pair in enumerate(self.facet_pairs):
             row = contacts[k]
-            # a plane proves the cylinders apart: no need to ask coal
-            raw = None if cylinder and gaps[k] > 0.0 else pair.coal_contact(R, t, R5s[k], p5s[k], precise)
-            if raw is None:
+            if gaps[k] > 0.0:          # proven apart: no need to ask coal
                 row[kernels.C_MODE] = kernels.MODE_NONE
                 continue
-            depth, normal, w5, _, R5, p5 = raw
             if cylinder:
-                row[kernels.C_MODE] = kernels.MODE_CYLINDER
-                row[kernels.C_DEPTH] = depth
-                row[kernels.C_N:kernels.C_N + 3] = normal
-                row[kernels.C_W5:kernels.C_W5 + 3] = w5
+                touching = pair.collide_into(R5s[k], p5s[k], precise, row)
+                row[kernels.C_MODE] = kernels.MODE_CYLINDER if touching else kernels.MODE_NONE
+                if not touching:
+                    self._remember_separation(k, pair, R5s[k], p5s[k])
                 continue
-            g = pair.refine_hyperellipsoid(R5, p5, normal, 0.0)
+            raw = pair.coal_contact(R, t, R5s[k], p5s[k], precise)
+            g = None if raw is None else pair.refine_hyperellipsoid(raw[4], raw[5], raw[1], 0.0)
             if g is None:
                 row[kernels.C_MODE] = kernels.MODE_NONE
+                if raw is None:
+                    self._remember_separation(k, pair, R5s[k], p5s[k])
                 continue
             row[kernels.C_MODE] = kernels.MODE_GIVEN
             row[kernels.C_DEPTH] = g.depth
@@ -320,6 +328,15 @@ class Segment:
             row[kernels.C_W5:kernels.C_W5 + 3] = g.witness_C5
             given[k, 0:3], given[k, 3:6] = g.normal, g.point
             given[k, 6:24], given[k, 24:42] = g.dpoint.ravel(), g.dnormal.ravel()
+
+    def _remember_separation(self, k: int, pair: FacetPair, R5: np.ndarray, p5: np.ndarray) -> None:
+        """Keep the distance bound coal found for a pair it found apart, with the C5 facet's pose."""
+        res = pair.result
+        if not res.isCollision() and res.distance_lower_bound > 0.0:
+            sep = self._sep[k]
+            sep[0] = res.distance_lower_bound
+            sep[1:10] = R5.ravel()
+            sep[10:13] = p5
 
     def facet_contacts(self, ev: Evaluation) -> list[tuple[str, ContactGeometry | None, float]]:
         """Full contact geometry (state, point, depth) of each facet at an evaluation."""
@@ -332,25 +349,14 @@ class Segment:
 
         R_K6_K5, p_K6_K5 [m]: pose of K5 in K6; twist: [v (K5 origin), omega] in K6
         axes [m/s, rad/s]. Returns [F (N), M (Nm)] about the K5 origin, K6 axes.
-        coal answers at 1e-8 m (``precise``: 1e-10 m, as the statics).
+        coal answers at 1e-8 m (``precise``: 1e-10 m, as the statics). Raises InputError for a
+        non-finite pose or twist, SolverError where the result is not finite (coal failed).
         """
-        if not (math.isfinite(R_K6_K5.sum() + p_K6_K5.sum())
-                and (twist is None or math.isfinite(twist.sum()))):
+        tw = self._zero6 if twist is None else twist
+        if not kernels.prepare_pose(R_K6_K5, p_K6_K5, tw, self._const, self._work, self.separation_bounds):
             raise InputError(f"wrench: non-finite pose or twist (p = {p_K6_K5}, twist = {twist})")
-        R, t, q, R5s, p5s, gaps = kernels.pose_and_facets(R_K6_K5, p_K6_K5, self.R0, self.p_J_K5,
-                                                          self.p_D0, self._geo)
-        model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q)
-        J = pin.getJointJacobian(model, data, self.jid, pin.ReferenceFrame.WORLD)
-        # K5's frame Jacobian, LOCAL_WORLD_ALIGNED: twist = J_K5 qdot, tau = J_K5^T w_K5
-        pin.updateFramePlacement(model, data, self._fid_K5)
-        J_K5 = pin.getFrameJacobian(model, data, self._fid_K5, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        self._coal_contacts(R, t, R5s, p5s, gaps, precise)
-        return kernels.hil_wrench(
-            self._zero6 if twist is None else twist, twist is not None, J_K5, q, J, R, t,
-            self._use_arr, self._disc_k, self.lig_P_J, self.lig_P_K6, self.lig_l0,
-            self.lig_curves.eps, self.lig_curves.F, self._lig_par, self._law, self._contacts,
-            self._geo, self._given, self._no_load, self._lig_out, self._fac_out)
+        self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
+        return kernels.hil_wrench(tw, twist is not None, p_K6_K5, self._const, self._work)
 
     def elastic_energy(self, q: np.ndarray) -> float:
         """Elastic potential of disc springs, ligaments and facets [J] (for gradient checks).

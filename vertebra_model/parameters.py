@@ -19,7 +19,10 @@ from spinehil.core.spatial import rot_x, rot_y
 from vertebra_model import params_path
 from spinehil.core.paramfile import read_tables
 
-DEFAULT_SET = "de_jager_1996"
+# The default set: the thesis tables with the open points decided (vertebra_model.calibration,
+# docs/vertebra_model.md). THESIS_SET: the tables and decisions as the thesis prints them.
+DEFAULT_SET = "biofidelic"
+THESIS_SET = "de_jager_1996"
 LIGAMENT_NAMES = ("ALL", "PLL", "FL", "ISL", "CL_left", "CL_right")
 SIDES = ("left", "right")
 

@@ -20,6 +20,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from spinehil.core.errors import SolverError
+from vertebra_model import kernels
 from vertebra_model.model import L_CHAR, Evaluation, ExternalLoad, Segment
 
 # The model's range of validity: beyond these deflections of the disc joint the
@@ -30,8 +31,12 @@ MAX_ROTATION_RAD = math.radians(30.0)
 RESIDUAL_TOL = 1e-10
 
 
+_SCALE = np.array([1.0, 1.0, 1.0, L_CHAR, L_CHAR, L_CHAR])
+
+
 def _scaled(r: np.ndarray) -> np.ndarray:
-    return np.concatenate([r[:3], r[3:] / L_CHAR])
+    """r with its moments over L_CHAR (forces and moments on one scale)."""
+    return r / _SCALE
 
 
 def relative_residual(ev: Evaluation) -> float:
@@ -69,8 +74,13 @@ def out_of_range(q: np.ndarray) -> str | None:
     return None
 
 
+_LIMITS = np.array([MAX_TRANSLATION_M] * 3 + [MAX_ROTATION_RAD] * 3)
+
+
 def _check_range(q: np.ndarray, load: ExternalLoad) -> None:
     """Raise :class:`SolverError` if q is outside the model's range (the load cannot be carried)."""
+    if (np.abs(q) <= _LIMITS).all():       # inside (NaN compares False: the checks below)
+        return
     if not np.all(np.isfinite(q)):
         raise SolverError(f"solver produced a non-finite pose for load F={load.force} N, M={load.moment} Nm")
     why = out_of_range(q)
@@ -124,9 +134,8 @@ def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
             break
         if it == max_iter:
             break
-        try:
-            dq = np.linalg.solve(K, r)
-        except np.linalg.LinAlgError:
+        dq, regular = kernels.solve(K, r)          # compiled: numpy's call costs more than a 6x6 solve
+        if not regular:
             break
         alpha = 1.0
         while True:

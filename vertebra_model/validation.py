@@ -209,6 +209,11 @@ def validate(segment: Segment, protocol: LoadCases | None = None,
                                                       protocol.point), unloaded.q)
     cases = [run_case(segment, protocol, c, preload, reference.get(c.name)) for c in protocol.cases]
     elapsed = time.perf_counter() - t0
+    alone = {}
+    for c in protocol.cases:  # each case's load without the preload: the facets' share of it
+        eq = solve_equilibrium(segment, segment.load(c.force, c.moment, protocol.point), unloaded.q)
+        alone[c.name] = {"facet_force_N": [float(F) for _, _, F in segment.facet_contacts(eq.evaluation)],
+                         "pose": pose_dict(segment.displacement(eq.q))}
     return {
         "cases": cases,
         "facets": segment.facet_model,
@@ -217,6 +222,7 @@ def validate(segment: Segment, protocol: LoadCases | None = None,
         "unloaded_equilibrium": {"pose": pose_dict(segment.displacement(unloaded.q)),
                                  "elements": element_report(segment, unloaded)},
         "preloaded_equilibrium": {"pose": pose_dict(segment.displacement(preload.q))},
+        "without_preload": alone,
         "solver": {"method": "Newton-Raphson, analytic tangent, line search + load stepping",
                    "iterations": int(sum(c["iterations"] for c in cases)),
                    "max_relative_residual": float(max(c["residual"] for c in cases)),
@@ -257,6 +263,37 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def format_comparison(sets: dict[str, dict[str, dict[str, Any]]], variants: list[str]) -> str:
+    """Parameter sets side by side: main motion, z (moment cases) or x ratio (force cases), and
+    the larger facet force of the two sides with the preload / under the case load alone."""
+    names = list(sets)
+    lines = ["Parameter sets side by side (z: (model - mean) / SD; x: model / (load / Table 2.4 "
+             "stiffness); facets: larger side [N] with the 49 N preload / the case load alone):"]
+    head = f"{'case':5s}"
+    for fm in variants:
+        for n in names:
+            head += f" {(n + ' ' + fm[:5]):>36s}"
+    lines.append(head)
+    first = sets[names[0]][variants[0]]["cases"]
+    for i, c in enumerate(first):
+        row = f"{c['name']:5s}"
+        for fm in variants:
+            for n in names:
+                r = sets[n][fm]
+                k = r["cases"][i]
+                fit = f"z {k['z']:+5.2f}" if k["z"] is not None else f"x {k['ratio']:5.2f}"
+                f_pre = max(r["cases"][i]["elements"][s]["force_N"] for s in ("facet_left", "facet_right"))
+                f_alone = max(r["without_preload"][k["name"]]["facet_force_N"])
+                row += f" {k['model']:7.3f}{k['unit'][:3]:>4s} {fit:8s} {f_pre:6.1f}/{f_alone:5.1f} N"
+        lines.append(row)
+    for fm in variants:
+        for n in names:
+            moments = [c for c in sets[n][fm]["cases"] if c["z"] is not None]
+            inside = [c["name"] for c in moments if abs(c["z"]) <= 1.0]
+            lines.append(f"{n} ({fm}): moment cases within 1 SD {len(inside)}/{len(moments)} ({', '.join(inside)})")
+    return "\n".join(lines)
+
+
 def plot(results: list[dict[str, Any]], path: str | Path) -> None:
     """Figure 2.17 style: load-rotation curves of LB, FLX, EXT, AR over the reference mean +- SD."""
     import matplotlib
@@ -281,6 +318,189 @@ def plot(results: list[dict[str, Any]], path: str | Path) -> None:
     axes[0].set_ylabel("moment [Nm]")
     axes[-1].legend(fontsize=8, loc="lower right")
     fig.suptitle("C5-C6 model vs Moroney et al. 1988 (49 N preload)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------ moment-rotation curves
+
+# Directions of the moment-rotation curves: name -> (moment axis 0/1/2 = Mx/My/Mz
+# in K6, rotation index in MOTIONS, names of the positive / negative direction;
+# flexion is +My, item 5).
+CURVE_AXES = {"flexion-extension": (1, 4, ("flexion", "extension")),
+              "lateral bending": (0, 3, ("+Mx", "-Mx")),
+              "axial rotation": (2, 5, ("+Mz", "-Mz"))}
+
+
+def _viscous_step(segment: Segment, q_prev: np.ndarray, load, dt: float) -> np.ndarray:
+    """One implicit-Euler step of the quasi-static viscoelastic segment (no inertia).
+
+    Solves tau(q, v = (q - q_prev) / dt) + J^T w = 0 by damped Newton on the
+    static tangent K plus C / dt, C = -dtau/dv of all dampers (disc,
+    ligaments, facets) by differences in v at the step's first iterate (tau
+    is linear in v between the clamps that keep a damper from making a
+    ligament push or a facet pull).
+    A step that does not converge is split in two half steps.
+    """
+    from spinehil.core.errors import SolverError
+    from vertebra_model.statics import damped_newton, out_of_range
+
+    C: list[np.ndarray] = []
+
+    def residual(q):
+        v = (q - q_prev) / dt
+        ev = segment.evaluate(q, v, tangent=True, load=load)
+        if not C:  # the damping matrix at the step's first iterate, kept for the step
+            C.append(np.zeros((6, 6)))
+            for j in range(6):
+                dv = v.copy()
+                dv[j] += 1e-6
+                C[0][:, j] = -(segment.evaluate(q, dv, load=load).tau - ev.tau) / 1e-6
+        return ev.tau, ev.stiffness + C[0] / dt, ev.force_scale, None
+
+    res = damped_newton(residual, q_prev, tol=1e-9, max_iter=60, range_check=out_of_range)
+    if res.converged:
+        return res.q
+    if dt < 1e-4:
+        raise SolverError(f"moment-rotation cycle: step not converged (relative residual {res.relative:.1e}"
+                          f"{', ' + res.why if res.why else ''}) for M={np.round(load.moment, 4).tolist()} Nm")
+    raise _SplitStep()
+
+
+class _SplitStep(Exception):
+    """A viscous step that needs halving (internal to :func:`moment_rotation_curve`)."""
+
+
+def _viscous_path(segment: Segment, q: np.ndarray, load_at, t0: float, t1: float) -> np.ndarray:
+    """Implicit Euler from t0 to t1 (one step, halved recursively where Newton fails)."""
+    try:
+        return _viscous_step(segment, q, load_at(t1), t1 - t0)
+    except _SplitStep:
+        tm = 0.5 * (t0 + t1)
+        return _viscous_path(segment, _viscous_path(segment, q, load_at, t0, tm), load_at, tm, t1)
+
+
+def moment_rotation_curve(segment: Segment, axis: str, peak_Nm: float = 2.5, rate_Nm_s: float = 0.5,
+                          cycles: int = 3, steps_per_ramp: int = 25,
+                          preload: LoadCases | None = None) -> dict[str, Any]:
+    """Cyclic moment-rotation curve of one direction, as spine testers run it.
+
+    A triangular moment 0 -> +peak -> -peak -> ... -> 0 at ``rate_Nm_s``
+    (default 0.5 Nm/s, peak 2.5 Nm: 20 s per cycle) about one K6 axis, on top
+    of the Moroney preload; quasi-static (inertia neglected) with the
+    model's rate terms (disc, ligament, facet dampers) by implicit Euler
+    (:func:`_viscous_step`). Rotations [deg] from the preloaded equilibrium.
+    Figures from the last cycle (Wilke et al. 1998 conventions):
+    ROM+/- (rotation at +-peak), NZ (the distance between the zero-moment
+    rotations of the two unloading branches), EZ+/- (ROM minus the
+    zero-moment rotation of its unloading branch), stiffness in the NZ (slope
+    of the loading branch through zero, +-0.25 Nm) and at the end of the EZ
+    (slope over the last 20 % of the load), hysteresis (loop area, Nm deg).
+    """
+    protocol = preload or load_cases()
+    m_axis, k, labels = CURVE_AXES[axis]
+    pF, pM = protocol.preload_force, protocol.preload_moment
+    pre = solve_equilibrium(segment, segment.load(pF, pM, protocol.point),
+                            solve_equilibrium(segment, segment.load(np.zeros(3), np.zeros(3), protocol.point)).q)
+    dt = peak_Nm / rate_Nm_s / steps_per_ramp
+    # moment path: quarter ramps 0->+P, +P->0, 0->-P, -P->0 per cycle
+    unit = np.concatenate([np.linspace(0, 1, steps_per_ramp + 1)[1:], np.linspace(1, 0, steps_per_ramp + 1)[1:],
+                           -np.linspace(0, 1, steps_per_ramp + 1)[1:], -np.linspace(1, 0, steps_per_ramp + 1)[1:]])
+    path = np.concatenate([[0.0], np.tile(unit, cycles)]) * peak_Nm
+    q = pre.q.copy()
+    d0 = segment.displacement(pre.q)
+    rot = [0.0]
+    def load_at(t):
+        """The load at time t [s] (linear between the path's samples)."""
+        M = pM.copy()
+        M[m_axis] += np.interp(t, times, path)
+        return segment.load(pF, M, protocol.point)
+
+    times = np.arange(len(path)) * dt
+    for i in range(1, len(path)):
+        q = _viscous_path(segment, q, load_at, times[i - 1], times[i])
+        rot.append(math.degrees(segment.displacement(q)[k] - d0[k]))
+    rot = np.array(rot)
+    n4 = 4 * steps_per_ramp
+    last = slice(len(path) - n4 - 1, len(path))
+    m_l, r_l = path[last], rot[last]
+
+    def zero_crossing(i0, i1):
+        """Rotation where the moment crosses zero in path[i0:i1] (linear interpolation)."""
+        mm, rr = m_l[i0:i1], r_l[i0:i1]
+        for j in range(len(mm) - 1):
+            if mm[j] == 0.0:
+                return float(rr[j])
+            if mm[j] * mm[j + 1] < 0:
+                return float(rr[j] + (rr[j + 1] - rr[j]) * (0 - mm[j]) / (mm[j + 1] - mm[j]))
+        return float(rr[-1])
+
+    s = steps_per_ramp
+    rom_pos, rom_neg = float(r_l[s]), float(r_l[3 * s])
+    zero_after_pos = zero_crossing(s, 2 * s + 1)      # unloading from +peak
+    zero_after_neg = zero_crossing(3 * s, 4 * s + 1)  # unloading from -peak
+    area = float(abs(np.sum(0.5 * (m_l[1:] + m_l[:-1]) * np.diff(r_l))))
+    # loading branch through zero of the last cycle: -P -> 0 (end) and 0 -> +P of the repeat; use
+    # the last ramp (-P -> 0) and the first ramp of the last cycle (0 -> +P)
+    up = np.concatenate([r_l[3 * s:4 * s + 1], r_l[1:s + 1] - r_l[0] + r_l[4 * s]])
+    mu = np.concatenate([m_l[3 * s:4 * s + 1], m_l[1:s + 1]])
+    sel = np.abs(mu) <= 0.25 + 1e-12
+    k_nz = float(np.polyfit(up[sel], mu[sel], 1)[0]) if sel.sum() >= 2 else float("nan")
+    hi = mu >= 0.8 * peak_Nm - 1e-12
+    k_ez = float(np.polyfit(up[hi], mu[hi], 1)[0]) if hi.sum() >= 2 else float("nan")
+    return {
+        "axis": axis, "positive": labels[0], "negative": labels[1],
+        "peak_Nm": peak_Nm, "rate_Nm_s": rate_Nm_s, "cycles": cycles,
+        "moment_Nm": path.tolist(), "rotation_deg": rot.tolist(),
+        "rom_deg": {labels[0]: rom_pos, labels[1]: -rom_neg},
+        "neutral_zone_deg": zero_after_pos - zero_after_neg,
+        "elastic_zone_deg": {labels[0]: rom_pos - zero_after_pos, labels[1]: -(rom_neg - zero_after_neg)},
+        "stiffness_Nm_per_deg": {"neutral_zone": k_nz, "elastic_zone_end": k_ez},
+        "hysteresis_Nm_deg": area,
+        "hysteresis_energy_mJ": area * math.pi / 180.0 * 1e3,
+    }
+
+
+def moment_rotation_curves(segment: Segment, **kw) -> dict[str, dict[str, Any]]:
+    """:func:`moment_rotation_curve` for flexion-extension, lateral bending and axial rotation."""
+    return {axis: moment_rotation_curve(segment, axis, **kw) for axis in CURVE_AXES}
+
+
+def format_curves(curves: dict[str, dict[str, Any]]) -> str:
+    """The curves' figures as a table (last cycle)."""
+    c0 = next(iter(curves.values()))
+    lines = [f"moment-rotation curves, 0 to +-{c0['peak_Nm']:.1f} Nm at {c0['rate_Nm_s']} Nm/s, "
+             f"{c0['cycles']} cycles, figures of the last (quasi-static with the model's dampers):",
+             f"{'direction':22s} {'ROM [deg]':>10s} {'EZ [deg]':>9s} {'NZ [deg]':>9s} "
+             f"{'k_NZ [Nm/deg]':>14s} {'k_EZ end':>9s} {'hysteresis [Nm deg]':>20s}"]
+    for c in curves.values():
+        for side in (c["positive"], c["negative"]):
+            lines.append(f"{c['axis'] + ' ' + side:22s} {c['rom_deg'][side]:10.3f} "
+                         f"{c['elastic_zone_deg'][side]:9.3f} {c['neutral_zone_deg']:9.4f} "
+                         f"{c['stiffness_Nm_per_deg']['neutral_zone']:14.3f} "
+                         f"{c['stiffness_Nm_per_deg']['elastic_zone_end']:9.3f} {c['hysteresis_Nm_deg']:20.4f}")
+    return "\n".join(lines)
+
+
+def plot_curves(curves_by_set: dict[str, dict[str, dict[str, Any]]], path: str | Path) -> None:
+    """Moment-rotation loops of each direction, one line per parameter set."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    axes_names = list(CURVE_AXES)
+    fig, axes = plt.subplots(1, len(axes_names), figsize=(13, 3.8))
+    for ax, name in zip(axes, axes_names):
+        for (label, curves), style in zip(curves_by_set.items(), ("-", "--", ":")):
+            c = curves[name]
+            ax.plot(c["rotation_deg"], c["moment_Nm"], style, lw=1, label=label)
+        ax.set_title(f"{name} (positive: {curves[name]['positive']})")
+        ax.set_xlabel("rotation [deg]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("moment [Nm]")
+    axes[-1].legend(fontsize=8, loc="lower right")
+    fig.suptitle("C5-C6 model, cyclic moment-rotation curves (49 N preload)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -18,6 +18,7 @@ articulating implant's coupling, and each process's name (:func:`process_name`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterable
 
 from spinehil.core.errors import InputError
@@ -77,7 +78,8 @@ def process_name(role: str) -> str:
 def build(mode: str | None, protocol=None, *, facets: str = "cylinder", controller: str = "improved",
           effects=None, seed: int = 0, key: bytes = b"", specimen=None, implant=None, models=None,
           replay=None, deadline_s: float = DEADLINE_S, takeover: bool = False, geometry=None,
-          only: str | Iterable[str] | None = None, run_id: bytes = NO_RUN) -> list[Part]:
+          only: str | Iterable[str] | None = None, run_id: bytes = NO_RUN, params=None,
+          calibration=None, rig_truth=None, rig_sensor_error=None, T_0K5=None) -> list[Part]:
     """The parts of a run of ``protocol`` on the simulated rig, in :data:`ROLES` order.
 
     ``mode``: virtual (nothing in the specimen slot; the model renders the whole segment),
@@ -94,7 +96,17 @@ def build(mode: str | None, protocol=None, *, facets: str = "cylinder", controll
     controller's deadline of the 1 kHz sensor and wrench streams (the supervisor's status
     deadline is twice that, 50 ms at least); ``takeover``: the model takes over a running
     model's stream; ``geometry``: the platform (default its parameter file); ``only``: a
-    role or roles to build (a real-time process builds its own).
+    role or roles to build (a real-time process builds its own). ``params``: the model's
+    vertebra parameter set (a name or TOML path, default the shipped one; ``spinehil residual
+    --report`` writes an augmented one); ``calibration``: the sensor calibration the
+    controller applies to its measurements (:class:`platform_ctrl.calibration.Calibration`,
+    default none); ``rig_truth``: the simulated rig's truth-plant parameters
+    (:func:`platform_ctrl.plant.load_truth`, default the shipped file); ``rig_sensor_error``: a
+    calibration whose forward map the simulated rig's sensors read through (an error the
+    controller's models do not know; ``spinehil bench close-loop``). ``T_0K5``: K5 in K0 (R, p
+    [m]) at the neutral TCP for the implant's rig slot and the model node (default
+    :func:`~spinehil.hil.nodes.reference_K5`, the default set's unloaded pose; a population
+    specimen is mounted at its own, ``spinehil.population``).
     """
     from platform_ctrl.geometry import load_platform
     from platform_ctrl.plant import Effects
@@ -115,9 +127,11 @@ def build(mode: str | None, protocol=None, *, facets: str = "cylinder", controll
     if mode == "implant" and ("rig" in want or "model" in want):
         implant = implant_of(protocol, implant) if implant is None or isinstance(implant, str) else implant
     makers = {"supervisor": lambda: _supervisor(protocol, codec, mode, deadline_s),
-              "rig": lambda: _rig(g, codec, mode, protocol, specimen, implant, effects, seed, replay, deadline_s),
-              "controller": lambda: _controller(g, codec, protocol, controller, effects, models, deadline_s),
-              "model": lambda: _model(g, codec, mode, facets, implant, takeover)}
+              "rig": lambda: _rig(g, codec, mode, protocol, specimen, implant, effects, seed, replay, deadline_s,
+                                  rig_truth, rig_sensor_error, T_0K5),
+              "controller": lambda: _controller(g, codec, protocol, controller, effects, models, deadline_s,
+                                                calibration),
+              "model": lambda: _model(g, codec, mode, facets, implant, takeover, params, T_0K5)}
     parts = []
     for role in want:
         make = makers[role]()
@@ -138,38 +152,47 @@ def _supervisor(protocol, codec: Codec, mode: str, deadline_s: float):
                                   heartbeat_deadline=max(HEARTBEAT_BACKSTOP_S, 2 * deadline_s))
 
 
-def _rig(g, codec: Codec, mode: str, protocol, specimen, implant, effects, seed: int, replay, deadline_s: float):
+def _rig(g, codec: Codec, mode: str, protocol, specimen, implant, effects, seed: int, replay, deadline_s: float,
+         truth=None, sensor_error=None, T_0K5=None):
     if replay is not None:
         return lambda: ReplayRigNode(replay, codec)
     from platform_ctrl.plant import PlatformRig
     if mode == "virtual":
         spec = free_slot()
     elif mode == "implant":
-        spec = ImplantSpecimen(implant, g)
+        spec = ImplantSpecimen(implant, g, T_0K5=T_0K5)
     else:
         spec = specimen if specimen is not None else specimen_of(protocol)
     # with no specimen to hold it (virtual, implant) the legs start carrying the platform
-    return lambda: RigNode(PlatformRig(g, spec, effects=effects, seed=seed, carry_weight=mode != "wrench"), codec,
-                           valve_deadline=deadline_s)
+    def plant():
+        rig = PlatformRig(g, spec, truth=truth, effects=effects, seed=seed, carry_weight=mode != "wrench")
+        if sensor_error is None:
+            return rig
+        from platform_ctrl.calibration import MiscalibratedRig
+        return MiscalibratedRig(rig, sensor_error)
+    return lambda: RigNode(plant(), codec, valve_deadline=deadline_s)
 
 
-def _controller(g, codec: Codec, protocol, controller: str, effects, models, deadline_s: float):
+def _controller(g, codec: Codec, protocol, controller: str, effects, models, deadline_s: float, calibration=None):
     if models is None:
         from platform_ctrl.actuator_model import load_identified
         models = load_identified()
     limits = getattr(protocol, "limits", None)
     deadlines = {"sensors": deadline_s, "wrench": deadline_s, "state": deadline_s}
     return lambda: ControllerNode(g, models, codec, controller, limits=limits, deadlines=deadlines,
-                                  expect_noise=effects.sensors)
+                                  expect_noise=effects.sensors, calibration=calibration)
 
 
-def _model(g, codec: Codec, mode: str, facets: str, implant, takeover: bool):
+def _model(g, codec: Codec, mode: str, facets: str, implant, takeover: bool, params=None, T_0K5=None):
     from vertebra_model.model import Segment
-    tissues = Segment(facets=facets) if mode == "virtual" else Segment(facets=facets, disc=False)
+    from vertebra_model.parameters import load_params
+    sp = load_params(params) if isinstance(params, (str, Path)) else params   # a name, a TOML or SegmentParams
+    tissues = Segment(sp, facets=facets) if mode == "virtual" else Segment(sp, facets=facets, disc=False)
     share_axes, share_centre = share_axes_of(implant) if mode == "implant" else ("all", None)
 
     def make():
-        node = ModelNode(tissues, g, codec, mode, facets, share_axes=share_axes, share_centre=share_centre)
+        node = ModelNode(tissues, g, codec, mode, facets, T_0K5=T_0K5, share_axes=share_axes,
+                         share_centre=share_centre)
         node.takeover = takeover
         return node
     return make

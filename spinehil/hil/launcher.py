@@ -3,8 +3,9 @@
 Before anything starts, the protocol's predicted motion is checked (:mod:`spinehil.hil.preflight`).
 The processes (each ``python -m spinehil.hil.realtime NODE`` or
 ``python -m spinehil.hil.recorder``) get a fresh run token (a random HMAC key in a
-0600 file in the run folder) and a fresh run id; the supervisor listens on a free loopback port
-and the others connect to it. The supervisor starts the protocol once every
+0600 file in the run folder) and a fresh run id; each listens on its own free loopback port
+and connects to the supervisor's and to those of the processes started before it (the peer
+mesh is given whole, not left to Zenoh's gossip discovery). The supervisor starts the protocol once every
 process of the run has declared its liveliness token. This process shows the
 progress live, stops everything at the end (SIGTERM; SIGKILL after 5 s),
 summarises the recording, exports it to CSV and plots target against
@@ -56,7 +57,9 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             replay: str | None = None, facets: str = "cylinder", progress: bool = True,
             effects: str = "all", timeout_s: float = 600.0, deadline_ms: float = 15.0,
             implant: str | None = None, rt_priority: bool = False, router: bool = False,
-            models: str | None = None, linger_s: float = 0.5, inject=None) -> dict:
+            models: str | None = None, linger_s: float = 0.5, inject=None, calibration: str | None = None,
+            params: str | None = None, live_port: int | None = None, report=None,
+            foxglove: bool = True) -> dict:
     """One run; returns the summary (also written to OUT/summary.json). ``implant``
     (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen).
     ``rt_priority``: run rig and controller under SCHED_FIFO (:data:`RT_PRIORITY`) where the
@@ -64,12 +67,25 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     the recorder runs niced (:data:`NICE`). ``router``: the processes in zenoh client mode
     through a router process (the several-hosts configuration of docs/interfaces.md, here
     on loopback) instead of peer to peer. ``models``: a folder of identified actuator models
-    the controller uses (``spinehil identify --out DIR``; default the shipped ones).
+    the controller uses (``spinehil identify --out DIR``; default the shipped ones; a
+    ``DIR/calibration.toml`` there is its sensor calibration). ``calibration``: a sensor
+    calibration file for the controller (platform_ctrl.calibration); ``params``: the model's
+    vertebra parameter set (name or TOML).
     Raises ParameterError before anything starts when the protocol's predicted motion passes
     its limits (:func:`spinehil.hil.preflight.check`). ``linger_s`` [s]: how long the processes
     go on after the run ended (done or safe) before they are stopped; ``inject``: called once,
     in a thread, when the run is running, as ``inject(procs, run)`` with ``run`` a dict of
-    ``key``, ``run_id``, ``endpoint``, ``rig``, ``out`` (``spinehil bench faults``)."""
+    ``key``, ``run_id``, ``endpoint``, ``rig``, ``out`` (``spinehil bench faults``). ``progress``:
+    True (a line of state, protocol time, phase and wrench on stderr), False, or a callable
+    ``progress(state, t_protocol, phase, status)`` called four times a second (``close()``
+    at the end if it has one; :class:`spinehil.demo.Progress`). ``report``: a callable
+    ``report(recording, out) -> dict`` whose result goes into the summary (the recording, read
+    once, as :func:`spinehil.hil.recorder.read_recording` returns it; ``spinehil demo``'s range of
+    motion). ``live_port``: also serve the
+    run's standard channels over the Foxglove WebSocket protocol on 127.0.0.1:``live_port``
+    (:func:`spinehil.hil.foxglove_view.live`: a niced reader of the recording, not a process of the run, whose
+    failure does not change the outcome). After the run the recording's standard channels go to
+    ``OUT/run_foxglove.mcap`` (:func:`spinehil.hil.foxglove_view.export_run`; ``foxglove`` False: not)."""
     from spinehil.hil.assembly import process_name, roles
     from spinehil.hil.protocol import load_protocol
     from spinehil.hil.specimens import implant_name
@@ -92,6 +108,9 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     nodes = [r for r in roles(mode) if r != "supervisor"]        # rig, controller[, model]
     names = nodes[:2] + ["recorder"] + nodes[2:]
     rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
+    # every link of the peer mesh given, not left to gossip discovery: a process's link to the
+    # recorder that never formed once cost a recording every message of that process
+    mesh = {n: f"tcp/127.0.0.1:{free_port()}" for n in names}
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.time()
     if router:
@@ -120,10 +139,20 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                 args += ["--replay", replay]
         elif n == "model":
             args = ["-m", "spinehil.hil.realtime", "model", *common, *timing, "--mode", mode, "--facets", facets,
-                    "--implant", implant, *rt[n]]
+                    "--implant", implant, *(["--params", str(params)] if params else []), *rt[n]]
         else:
-            args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []), *rt[n]]
+            args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
+                    *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
+        if not router:      # the explicit mesh: each listens on its own port, connects to the earlier ones
+            args += ["--listen", mesh[n], *(a for m in names[:names.index(n)] for a in ("--connect", mesh[m]))]
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
+    live = None
+    if live_port is not None:      # the Foxglove live view: reads the recording; outside procs, the run does not wait for it
+        from spinehil.hil.foxglove_view import LIVE_NICE
+        live = _spawn(["-m", "spinehil.hil.foxglove_view", "live", "--recording", str(out), "--rig", rig,
+                       "--key-file", str(key_file), "--run-id", run_id.hex(), "--port", str(live_port), "--mode", mode,
+                       "--model", facets, *(["--implant", implant] if mode == "implant" else []),
+                       *(["--params", str(params)] if params else [])], out / "live.log", LIVE_NICE)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),
                      "run_id": run_id.hex(), "preflight": preflight}
     if mode == "implant":
@@ -135,11 +164,20 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     finally:
         if ctx.get("thread") is not None:      # an injected fault finishes its observation first
             ctx["thread"].join(timeout=timeout_s)
+        if live is not None and live.poll() is None:
+            live.terminate()                   # first: niced, it may need the others' stopping time to exit
         _stop(procs)
+        if live is not None:
+            _stop({"live": live})
     summary["wall_s"] = time.time() - t_start
     summary["processes"] = {n: _report(out / f"{n}.log") for n in procs}
     summary["died"] = died
-    summary.update(_summarise(out, key, proto))
+    if live is not None:
+        summary["live"] = {"url": f"ws://127.0.0.1:{live_port}", **_report(out / "live.log")}
+    summary.update(_summarise(out, key, proto, report))
+    if foxglove:
+        from spinehil.hil.foxglove_view import export_run
+        summary.update(export_run(summary, key, params))
     summary.update(outcome(summary))
     from spinehil.core.files import write_json
     write_json(out / "summary.json", summary)
@@ -203,7 +241,11 @@ def _watch(procs, ctx: dict, proto, progress: bool, timeout_s: float, procs_logs
                     else:
                         last_status = m
             tty = sys.stderr.isatty()
-            if progress and time.time() - last_print > (0.25 if tty else 5.0):
+            if callable(progress) and time.time() - last_print > 0.25:
+                last_print = time.time()        # the caller's display (spinehil.demo.Progress)
+                ph = [p.name for p in proto.phases if p.t_start <= t_p < p.t_end]
+                progress(state, t_p, ph[0] if ph else None, last_status)
+            elif progress and time.time() - last_print > (0.25 if tty else 5.0):
                 last_print = time.time()
                 line = f"\r  {state:8s} t = {t_p:6.1f} / {proto.duration:.1f} s"
                 ph = [p.name for p in proto.phases if p.t_start <= t_p < p.t_end]
@@ -218,7 +260,9 @@ def _watch(procs, ctx: dict, proto, progress: bool, timeout_s: float, procs_logs
                 else:
                     print(line.strip(), file=sys.stderr, flush=True)
             time.sleep(0.01)
-        if progress:
+        if callable(getattr(progress, "close", None)):
+            progress.close()
+        elif progress:
             print(file=sys.stderr)
     finally:
         s.close()
@@ -255,10 +299,12 @@ def _report(log: Path) -> dict:
     return {"log_tail": lines[-5:]}
 
 
-def _summarise(out: Path, key: bytes, proto) -> dict:
-    """Tracking of the target wrench, deadline misses and the safe state, from the recording."""
+def _summarise(out: Path, key: bytes, proto, report=None) -> dict:
+    """Tracking of the target wrench, deadline misses and the safe state, from the recording;
+    ``report(rec, out)``'s dict added (the recording read once)."""
     from spinehil.hil.recorder import export_csv, read_recording
-    recs = sorted(out.glob("*.mcap"))
+    from spinehil.hil.foxglove_view import COMPANION
+    recs = sorted(p for p in out.glob("*.mcap") if p.name != COMPANION)     # not a previous run's Foxglove copy
     if not recs:
         return {"recording": None, "error": "no recording was written"}
     rec = read_recording(recs[-1], key)
@@ -299,6 +345,8 @@ def _summarise(out: Path, key: bytes, proto) -> dict:
         res.update(_sample_to_valve(rec, t[0]))
         _plot(out / "run.png", t, tg, me, proto.name)
         res["plot"] = str(out / "run.png")
+    if report is not None:
+        res.update(report(rec, out))
     try:
         csv = out / "run.csv"
         export_csv(recs[-1], csv, key)

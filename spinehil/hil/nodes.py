@@ -398,8 +398,11 @@ class ControllerNode:
 
     def __init__(self, geometry, models, codec: Codec, controller: str = "improved",
                  limits: dict | None = None, deadlines: dict | None = None, expect_noise: bool = True,
-                 wrench_box: np.ndarray | None = None):
+                 wrench_box: np.ndarray | None = None, calibration=None):
         self.g, self.codec = geometry, codec.for_source("controller")
+        # the sensor calibration (platform_ctrl.calibration): its inverse applied to every sample
+        self.correct = calibration.corrector() if calibration is not None else None
+        self.valve = calibration.valve_command if calibration is not None else None
         self.guard = Guard(models, Limits(), expect_noise=expect_noise)
         ctrl = ImprovedController(models) if controller == "improved" else ThesisController(models, dt=1e-3)
         self.pfc = PlatformForceControl(geometry, ctrl, self.guard)
@@ -453,6 +456,8 @@ class ControllerNode:
         self.deadlines["sensors"].seen(now)
         sat = msg["saturated"].reshape(6, 3) > 0.5
         self.meas = Measurement(Q=msg["Q"], p=msg["p"], s=msg["s"], saturated=sat, t=msg.t_sample)
+        if self.correct is not None:
+            self.meas = self.correct(self.meas)
         R_prev = self.pfc.R
         R, p = self.pfc.pose(now, self.meas)
         new = ks.pose_vector(R, p)
@@ -589,6 +594,8 @@ class ControllerNode:
         w_weight = self.weight_wrench()
         Q_T = self.pfc.leg_targets(w + w_weight)
         u_raw = self.ctrl.step(now, self.meas, Q_T) if self.guard.reason is None else None
+        if u_raw is not None and self.valve is not None:
+            u_raw = self.valve(u_raw)                 # a valve dead band found: its inverse
         if self.fresh or self.guard.reason is not None:
             u, _ = self.guard.filter(now, self.meas, Q_T, u_raw)
             self.u_last = u

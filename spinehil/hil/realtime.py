@@ -207,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
                                      "id of the supervisor's first fresh state message, docs/interfaces.md)")
     ap.add_argument("--models", help="controller: folder of identified actuator models (spinehil identify "
                                      "--out DIR; default the shipped ones)")
+    ap.add_argument("--calibration", help="controller: sensor calibration file it applies to its samples "
+                                          "(default DIR/calibration.toml of --models, if there)")
+    ap.add_argument("--params", help="model: vertebra parameter set (name or TOML; default the shipped one)")
     ap.add_argument("--connect", action="append", help="zenoh endpoint(s) to connect to")
     ap.add_argument("--listen", action="append", help="zenoh endpoint(s) to listen on")
     ap.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
@@ -414,14 +417,18 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
         from spinehil.hil.preflight import check
         mode = a.mode or proto.mode
         check(proto, mode, a.implant if mode == "implant" else None, a.facets)   # before anything moves
-    models = None
+    models = calibration = None
     if a.node == "controller" and a.models:
         from platform_ctrl.actuator_model import load_identified
         models = load_identified(a.models)
+    if a.node == "controller":
+        from platform_ctrl.calibration import load_for
+        calibration = load_for(a.models, a.calibration)
     part, = build(a.mode or DEFAULT_MODE.get(a.node), proto, only=a.node, facets=a.facets,
                   effects=Effects.parse(a.effects), seed=a.seed, key=key, implant=a.implant,
                   replay=a.replay, deadline_s=a.deadline_ms / 1e3, takeover=a.takeover, geometry=g,
-                  models=models, run_id=run_id)
+                  models=models, run_id=run_id, calibration=calibration,
+                  params=a.params if a.node == "model" else None)
     node = part.node
     if a.node == "rig" and not a.replay:
         part.make().rig.step(np.full(6, 5.0))     # compile before declaring liveliness

@@ -1167,9 +1167,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--key-file", help="run key file (its bytes); recorded as a fingerprint only")
     r.add_argument("--run-id", help="the run's id (16 hex digits, as the other processes get it); without it every "
                                     "run id is recorded and the metadata say run_id unknown")
-    r.add_argument("--connect", nargs="*", default=[f"tcp/127.0.0.1:{DEFAULT_PORT}"],
-                   help="Zenoh endpoints to connect to")
-    r.add_argument("--listen", nargs="*", default=[], help="Zenoh endpoints to listen on")
+    r.add_argument("--connect", action="extend", nargs="*",
+                   help=f"Zenoh endpoints to connect to (repeatable; default tcp/127.0.0.1:{DEFAULT_PORT}; "
+                        "given without one: none)")
+    r.add_argument("--listen", action="extend", nargs="*", help="Zenoh endpoints to listen on (repeatable)")
     r.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
                    help="peer (default) or client: through the router given by --connect")
     r.add_argument("--meta", action="append", default=[], help="run metadata KEY=VALUE (protocol, mode, model, ...)")
@@ -1211,7 +1212,8 @@ def main(argv: list[str] | None = None) -> int:
                 stop["now"] = True
             signal.signal(signal.SIGTERM, _stop)
             signal.signal(signal.SIGINT, _stop)
-            record(args.rig, args.out, key if args.key_file else None, args.connect, args.listen, _parse_meta(args.meta),
+            record(args.rig, args.out, key if args.key_file else None,
+                   [f"tcp/127.0.0.1:{DEFAULT_PORT}"] if args.connect is None else args.connect, args.listen or [], _parse_meta(args.meta),
                    args.flush_interval, args.fsync, stop=lambda: stop["now"], queue=args.queue,
                    zenoh_mode=args.zenoh_mode, run_id=run_id)
         elif args.cmd == "info":

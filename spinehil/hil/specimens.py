@@ -90,9 +90,10 @@ class ImplantSpecimen:
 
     name = "implant"
 
-    def __init__(self, implant, geometry, zeta_min: float = 0.05):
+    def __init__(self, implant, geometry, zeta_min: float = 0.05, T_0K5=None):
         self.implant = implant
-        self.R_0K5, self.p_0K5 = reference_K5(geometry)
+        # K5 in K0 at the neutral TCP (R, p [m]): where the rig holds C5 (default: the default set's)
+        self.R_0K5, self.p_0K5 = reference_K5(geometry) if T_0K5 is None else T_0K5
         self.p_ref = geometry.p_EE0.copy()
         self.R_ref = np.eye(3)
         self.K = np.zeros((6, 6))

@@ -21,10 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-from spinehil.core.errors import InputError, ParameterError
+from spinehil.core.errors import InputError, ParameterError, SpinehilError
 from spinehil.core.files import write_text
 from spinehil.residual.effects import EFFECTS, input_transform
 from spinehil.core.units import split_key
+
+
+# input effects of the hypothesis space that are no member of the first library: their
+# hyper-parameters (SI, in this order; spinehil.residual.effects.input_transform)
+INPUT_ONLY = {"dead_band": ("centre", "width"), "valve_lag": ("tau",), "saturation_high": ("u_max",),
+              "saturation_low": ("u_min",)}
 
 
 def apply_input(transforms: list, u: np.ndarray, dt: float, channels: dict) -> tuple[np.ndarray, np.ndarray | None]:
@@ -62,10 +68,19 @@ def load_augmentation(path: str | Path) -> dict | None:
     for n, it in enumerate(items, start=1):
         label = f"{where}: [[augment]] #{n}"
         name = it.get("effect")
-        if name not in EFFECTS:
-            raise ParameterError(f"{label}: unknown effect {name!r}; known: {', '.join(EFFECTS)}")
-        e = EFFECTS[name]
         role, ch = it.get("role"), it.get("channel")
+        if name in INPUT_ONLY and role == "input" and isinstance(ch, str):
+            h = []
+            for hk in INPUT_ONLY[name]:
+                keys = [k for k in it if split_key(k)[0] == hk]
+                if not keys:
+                    raise ParameterError(f"{label}: {name} needs its {hk!r} [unit]")
+                h.append(float(it[keys[0]]))
+            out.setdefault(ch, {"input": [], "output": []})["input"].append((name, tuple(h) if len(h) > 1 else h[0]))
+            continue
+        if name not in EFFECTS:
+            raise ParameterError(f"{label}: unknown effect {name!r}; known: {', '.join([*EFFECTS, *INPUT_ONLY])}")
+        e = EFFECTS[name]
         if role not in ("input", "output") or not isinstance(ch, str):
             raise ParameterError(f"{label}: needs channel = \"...\" and role = \"input\" | \"output\"")
         h = None
@@ -125,6 +140,267 @@ def save_augmented(path: str | Path, kind: str, effects: list[dict], base_files:
              f'base = "{base_files[0] if base_files else kind}"'] + augment_lines(effects)
     write_text(path, "\n".join(lines) + "\n")
     return [str(path)]
+
+
+# ------------------------------------------------------------------ acting on what is found
+# An effect found is one of: an effect of the sensor (a load cell's gain and offset, a reading's
+# delay), which goes in the sensor calibration the controller applies (platform_ctrl.calibration);
+# a change of the vertebra's parameters, which goes in a parameter set (vertebra_model.parameters);
+# or a part of the actuator's or platform's model ([[augment]] tables above).
+
+# the controller's sensor channels whose model is a static map of its other sensors (a leg's
+# force g(s, p) from the measured stroke and pressure, eq. 4.28): an error there compares two
+# sensors. A pressure's model integrates the valve law open loop (eq. 4.21): a gain there is
+# the valve's, not the transducer's, and stays in the model.
+SENSOR_CHANNEL = ("Q",)
+
+
+def effect_kind(e: dict, channel: str, role: str) -> str:
+    """Where an effect found on ``channel`` belongs: ``sensor`` (the calibration), ``vertebra``
+    (a parameter set) or ``model`` (``[[augment]]`` tables). An entry's own ``kind`` decides
+    where the analysis gives one; else a sensor gain, and a delay that is not a re-simulated
+    valve input, on a load cell (:data:`SENSOR_CHANNEL`) is the sensor's."""
+    kind = e.get("kind") or (e.get("channels", {}).get(channel, {}) or {}).get("kind")
+    if kind in ("sensor", "vertebra"):
+        return kind
+    if kind is not None:
+        return "model"
+    sensor_ch = channel[:1] in SENSOR_CHANNEL and channel[1:].isdigit()
+    if sensor_ch and (e["name"] == "sensor_gain" or (e["name"] == "transport_delay" and role == "output")):
+        return "sensor"
+    return "model"
+
+
+def calibration_channels(effects: list[dict]) -> dict[str, dict]:
+    """The sensor effects found as calibration entries ``{channel: {"gain", "offset" [SI],
+    "delay" [s]}}`` (:class:`platform_ctrl.calibration.Calibration` ``from_channels``).
+
+    A sensor gain's columns [1, prediction] with coefficients (a, b) mean measured =
+    (1 + b) true + a: gain 1 + b, offset a. A delay d of a reading: delay d."""
+    out: dict[str, dict] = {}
+    for e in effects:
+        for ch, c in e["channels"].items():
+            if effect_kind(e, ch, c.get("role", "output")) != "sensor":
+                continue
+            d = out.setdefault(ch, {})
+            if e["name"] == "sensor_gain":
+                a, b = (list(c["coefficients_si"]) + [0.0, 0.0])[:2]
+                d["gain"] = d.get("gain", 1.0) * (1.0 + float(b))
+                d["offset"] = d.get("offset", 0.0) + float(a)
+            elif e["name"] == "transport_delay":
+                d["delay"] = d.get("delay", 0.0) + float(c["hyper"])
+            elif "gain" in c or "offset" in c or "delay" in c:         # an analysis's own sensor entry
+                for k in ("gain", "offset", "delay"):
+                    if k in c:
+                        d[k] = float(c[k])
+    return out
+
+
+def write_calibration(path: str | Path, effects: list[dict], source: str, n: int = 6) -> str | None:
+    """Write ``path`` (a calibration file) for the sensor effects found; None if there are none."""
+    from platform_ctrl.calibration import Calibration
+    chans = calibration_channels(effects)
+    if not chans:
+        return None
+    chans = {k: v for k, v in chans.items() if 1 <= int(k[1:]) <= n}
+    Calibration.from_channels(chans, n, source=source).save(
+        path, f"sensor calibration written by spinehil residual from {source}")
+    return str(path)
+
+
+def param_changes(effects: list[dict]) -> dict[str, tuple[str, float]]:
+    """The vertebra-parameter effects found as ``{"section.key": ("scale", x) | ("value", SI)}``
+    (keys of a parameter set, ``vertebra_model/params/*.toml``, without their unit). An effect
+    of kind ``vertebra`` names them in its ``param_changes`` (the same mapping) or in its
+    ``parameters`` as ``"section.key scale"`` / ``"section.key"`` (SI)."""
+    out: dict[str, tuple[str, float]] = {}
+    for e in effects:
+        if e.get("kind") != "vertebra":
+            continue
+        for k, v in (e.get("param_changes") or {}).items():
+            out[k] = (str(v[0]), float(v[1]))
+        for k, v in (e.get("parameters") or {}).items():
+            if not isinstance(v, (int, float)) or "." not in k:
+                continue
+            if k.endswith(" scale"):
+                key = k[:-len(" scale")]
+                out[key] = ("scale", out.get(key, ("scale", 1.0))[1] * float(v))
+            else:
+                out[k] = ("value", float(v))
+    return out
+
+
+def write_param_set(base: str | Path, changes: dict[str, tuple[str, float]], path: str | Path,
+                    note: str = "") -> str:
+    """A copy of the parameter set ``base`` (a name of vertebra_model/params or a TOML path)
+    with ``changes`` applied (:func:`param_changes`; a scale multiplies each number of the
+    key, a value in SI replaces it in the file's unit), written to ``path`` and checked by
+    loading it (:func:`vertebra_model.parameters.load_params`). Comments and layout stay."""
+    import re
+    import tomllib
+
+    from spinehil.core.units import UNITS
+    from vertebra_model import params_path
+    from vertebra_model.parameters import load_params
+    src = Path(base)
+    if not src.suffix:
+        src = params_path(str(base))
+    lines = src.read_text().splitlines()
+    todo = dict(changes)
+    section = ""
+    head = re.compile(r"^\s*\[([^\[\]]+)\]\s*(#.*)?$")
+    for n, line in enumerate(lines):
+        m = head.match(line)
+        if m:
+            section = m.group(1).strip()
+            continue
+        if "=" not in line or line.lstrip().startswith("#"):
+            continue
+        try:
+            (key, val), = tomllib.loads(line).items()
+        except (tomllib.TOMLDecodeError, ValueError):
+            continue
+        name, unit = split_key(key)
+        full = f"{section}.{name}"
+        if section == "meta" and name == "name":
+            lines[n] = f'name = "{val} (augmented)"'
+            continue
+        if full not in todo:
+            continue
+        how, x = todo.pop(full)
+        if how == "scale":
+            new = [v * x for v in val] if isinstance(val, list) else val * x
+        elif how == "shift":                      # add x (SI) in the file's unit
+            f = UNITS[unit][1] if unit else 1.0
+            new = [v + x / f for v in val] if isinstance(val, list) else val + x / f
+        elif how == "value":
+            f = UNITS[unit][1] if unit else 1.0
+            new = x / f
+        else:
+            raise InputError(f"parameter change {full}: {how!r}, expected scale or value")
+        comment = line.split("#", 1)[1] if "#" in line.split("=", 1)[1] else None
+        text = "[" + ", ".join(repr(float(v)) for v in new) + "]" if isinstance(new, list) else repr(float(new))
+        lhs = line.split("=", 1)[0].rstrip()
+        lines[n] = f"{lhs} = {text}" + (f"  #{comment}" if comment else "")
+    if todo:
+        raise InputError(f"{src}: no parameter(s) {', '.join(sorted(todo))} to change")
+    header = [f"# Augmented by spinehil residual from {src.name}: "
+              + ", ".join(f"{k} {'x' if h == 'scale' else '='} {v:.6g}" for k, (h, v) in changes.items())]
+    if note:
+        header.append(f"# {note}")
+    write_text(path, "\n".join(header + lines) + "\n")
+    try:
+        load_params(path)
+    except SpinehilError:
+        Path(path).unlink(missing_ok=True)
+        raise
+    return str(path)
+
+
+def from_report(report_effects: list[dict]) -> tuple[dict, dict, dict]:
+    """The report's effects (docs/residual.md "Result": each term's level, kind, target and SI
+    parameters) as what acts on them: (sensor calibration entries {channel: {"gain", "offset",
+    "delay"}} of the load cells, vertebra parameter changes {"section.key": (how, x)}, valve
+    input effects {actuator index: [(effect, {"key [unit]": SI})]}). Terms of another kind
+    (an actuator's identified parameter, the platform's legs, the TCP load cell) are left to
+    the augmented model's tables."""
+    cal: dict[str, dict] = {}
+    par: dict[str, tuple[str, float]] = {}
+    valve: dict[int, list] = {}
+    for e in report_effects:
+        for tm in e.get("terms", []):
+            kind, name, target = tm.get("kind"), tm.get("name"), str(tm.get("target", ""))
+            ps = tm.get("parameters", {})
+            if (kind == "sensor" and tm.get("level", "sensor") == "sensor" and target[:1] in SENSOR_CHANNEL
+                    and target[1:].isdigit()):       # a drift or ramp (level time) is no calibration
+                d = cal.setdefault(target, {})
+                for k, v in ps.items():
+                    key = split_key(k)[0]
+                    if key == "gain_error":
+                        d["gain"] = d.get("gain", 1.0) * (1.0 + float(v))
+                    elif key == "offset":
+                        d["offset"] = d.get("offset", 0.0) + float(v)
+                    elif key in ("delay", "tau") and name in ("transport_delay", "sensor_lag"):
+                        d["delay"] = d.get("delay", 0.0) + float(v)   # a lag is predicted as a delay
+            elif kind == "vertebra":
+                par.update(_vertebra_change(name, target, ps))
+            elif kind == "input" and target.startswith("valve ") and name in INPUT_ONLY:
+                valve.setdefault(int(target.split()[1]), []).append((name, ps))
+    return cal, par, valve
+
+
+DISC_KEYS = {"k_x+": "k_x_plus", "k_x-": "k_x_minus", "k_y": "k_y", "k_z+": "k_z_plus", "k_z-": "k_z_minus",
+             "k_phix": "k_phix", "k_phiy+": "k_phiy_plus", "k_phiy-": "k_phiy_minus", "k_phiz": "k_phiz"}
+FACET_BODIES = [f"facets.{side}.{b}" for side in ("left", "right") for b in ("C5", "C6")]
+
+
+def _vertebra_change(name: str, target: str, ps: dict) -> dict[str, tuple[str, float]]:
+    """A vertebra element term (spinehil.residual.space) as parameter-set changes."""
+    if name == "element_stiffness" and "factor" in ps:
+        f = float(ps["factor"])
+        if target.startswith("ligament "):       # the force curve scaled (F_A, F_B are relative)
+            return {f"ligaments.{target.split()[1]}.F_max": ("scale", f)}
+        if target.startswith("disc ") and target.split()[1] in DISC_KEYS:
+            return {f"disc.{DISC_KEYS[target.split()[1]]}": ("scale", f)}
+        if target == "facets":                   # eq. 2.5's law scaled (both branches)
+            return {"facet_contact.k_quadratic": ("scale", f), "facet_contact.k_linear": ("scale", f)}
+    if name == "element_reference_length" and target.startswith("ligament ") and "change" in ps:
+        return {f"ligaments.{target.split()[1]}.l0": ("scale", 1.0 + float(ps["change"]))}
+    if name == "element_gap" and "gap [m]" in ps:
+        # a wider gap between the facet plates: each plate half as much thinner (the cylinders'
+        # half-height, the hyperellipsoids' c)
+        g = float(ps["gap [m]"])
+        return {**{f"{b}.half_height": ("shift", -0.5 * g) for b in FACET_BODIES},
+                **{f"{b}.c": ("shift", -0.5 * g) for b in FACET_BODIES}}
+    return {}
+
+
+def _valve_lines(valve: dict[int, list]) -> dict[int, list[str]]:
+    out: dict[int, list[str]] = {}
+    for i, items in valve.items():
+        for name, ps in items:
+            out.setdefault(i, []).extend(["", "[[augment]]", f'effect = "{name}"', f'channel = "p{i}"',
+                                          'role = "input"'] + [f'"{k}" = {float(v)!r}' for k, v in ps.items()])
+    return out
+
+
+def act_on(effects: list[dict], kind: str, out_dir: str | Path, base_files: list[str], source: str,
+           vertebra_base: str | Path | None = None, report_effects: list[dict] | None = None) -> list[str]:
+    """Everything the effects found change, written to ``out_dir``: the augmented model
+    (:func:`save_augmented` of the first library's view ``effects``), the sensor calibration
+    (``calibration.toml``), for vertebra effects the parameter set (``vertebra_params.toml``),
+    and the valves' input effects in the actuators' files. ``report_effects``: the report's
+    effects (:func:`from_report`), which decide the calibration, the parameter set and the
+    valves where given. Returns the files."""
+    from platform_ctrl.calibration import FILE_NAME
+    from vertebra_model.parameters import DEFAULT_SET
+    out_dir = Path(out_dir)
+    files = save_augmented(out_dir, kind, effects, base_files)
+    cal_ch, par_ch, valve = (from_report(report_effects) if report_effects is not None
+                             else (calibration_channels(effects), param_changes(effects), {}))
+    if kind == "actuator":
+        for i, lines in _valve_lines(valve).items():
+            f = out_dir / f"actuator_{i}.toml"
+            if f.exists():
+                write_text(f, f.read_text().rstrip("\n") + "\n" + "\n".join(lines) + "\n")
+    if kind == "actuator" and base_files:
+        # a models folder drives a rig (--models DIR): the actuators the data left out, as they were
+        import shutil
+        src = Path(base_files[0]).parent
+        for f in sorted(src.glob("actuator_*.toml")):
+            if not (out_dir / f.name).exists():
+                shutil.copyfile(f, out_dir / f.name)
+                files.append(str(out_dir / f.name))
+    if cal_ch:
+        from platform_ctrl.calibration import Calibration
+        cal_ch = {k: v for k, v in cal_ch.items() if 1 <= int(k[1:]) <= 6}
+        Calibration.from_channels(cal_ch, 6, source=source).save(
+            out_dir / FILE_NAME, f"sensor calibration written by spinehil residual from {source}")
+        files.append(str(out_dir / FILE_NAME))
+    if par_ch:
+        files.append(write_param_set(vertebra_base or DEFAULT_SET, par_ch, out_dir / "vertebra_params.toml",
+                                     f"from {source}"))
+    return files
 
 
 def check_kind(path: str | Path, kind: str) -> None:

@@ -43,10 +43,17 @@ def smooth_derivative(x: np.ndarray, dt: float) -> np.ndarray:
     return savgol_filter(x, w, 2, deriv=1, delta=dt)
 
 
-def smooth(x: np.ndarray, dt: float) -> np.ndarray:
-    """Savitzky-Golay smoothing (quadratic, ~20 ms, at least 7 samples), no lag."""
+def smooth(x: np.ndarray, dt: float, window_s: float = 0.02) -> np.ndarray:
+    """Savitzky-Golay smoothing (quadratic, ``window_s``, at least 7 samples), no lag."""
     from scipy.signal import savgol_filter
-    return savgol_filter(x, max(7, int(round(0.02 / dt)) | 1), 2)
+    return savgol_filter(x, max(7, int(round(window_s / dt)) | 1), 2)
+
+
+# The stroke enters the pressure's prediction (eq. 4.21) through ds/dt: a 20 ms window left
+# its 10 um noise as ~0.25 x the pressure sensor's noise, coloured by the valve's pole
+# (a null record at RMS 1.07 x noise, Ljung-Box p 1e-83); 50 ms: 1.01 x; 100 ms biased the
+# 0.4 s stroke transitions (1.08 x). Measured on the benchmark's null step record.
+STROKE_WINDOW_S = 0.05
 
 
 def smooth_loo(x: np.ndarray, dt: float) -> np.ndarray:
@@ -99,6 +106,9 @@ class Baseline:
     # so channels whose prediction noise dominates are not searched (analysis.EIV_RATIO)
     eiv_sensitive: bool = False
     model_files: list[str] = field(default_factory=list)
+    # what the element-level hypotheses need (the model objects, the smoothed inputs):
+    # spinehil.residual.space builds the model's sensitivities from it
+    info: dict = field(default_factory=dict)
 
 
 def build(kind: str, data: Dataset, models: str | Path | None = None, facets: str = "cylinder") -> Baseline:
@@ -149,12 +159,13 @@ def _actuator(data: Dataset, models) -> Baseline:
     outs: dict[str, Output] = {}
     sig: dict[str, np.ndarray] = {"t": t}
     files = []
+    info: dict = {}
     for i in data.actuators:
         m, aug, f = load_actuator_model(models, i)
         files.append(str(f))
         u, s, p, Q = data[f"u{i}"], data[f"s{i}"], data[f"p{i}"], data[f"Q{i}"]
         sdot = smooth_derivative(s, dt)   # (a symmetric derivative: no weight on the sample itself)
-        s_smooth = smooth(s, dt)          # the stroke's noise would enter eq. 4.21 through ds/dt
+        s_smooth = smooth(s, dt, STROKE_WINDOW_S)   # the stroke's noise would enter eq. 4.21 through ds/dt
         s_loo = smooth_loo(s, dt)
         base_transforms = aug.get(f"p{i}", {}).get("input", []) if aug else []
 
@@ -163,8 +174,15 @@ def _actuator(data: Dataset, models) -> Baseline:
         u_next = np.r_[u[1:], u[-1]]
 
         def resim(transforms, m=m, u=u_next, s=s_smooth, p0=p[0], base=tuple(base_transforms)):
-            uu, gain = apply_input(list(base) + list(transforms), u, dt, data.ch)
-            return m.predict_pressure(uu, s, p0, dt, f1_gain=gain)
+            # ("model", ((name, factor), ...)) entries scale identified parameters (space.ACTUATOR_PARAMS)
+            mod = [dict(tr[1]) for tr in transforms if tr[0] == "model"]
+            rest = [tr for tr in transforms if tr[0] != "model"]
+            mm = m
+            if mod:
+                from spinehil.residual.space import modified_actuator
+                mm = modified_actuator(m, mod)
+            uu, gain = apply_input(list(base) + rest, u, dt, data.ch)
+            return mm.predict_pressure(uu, s, p0, dt, f1_gain=gain)
 
         phat = resim([])
         Qhat = m.force_series(s, p)
@@ -177,11 +195,12 @@ def _actuator(data: Dataset, models) -> Baseline:
         # features see the leave-one-out smoothed stroke and pressure (smooth_loo)
         outs[f"p{i}"] = Output(f"p{i}", p, phat, "bar", 1e-5, s_loo, sdot, "pressure", resim, i, phat)
         outs[f"Q{i}"] = Output(f"Q{i}", Q, Qhat, "N", 1.0, s_loo, sdot, "force", None, i, Qfeat)
+        info[i] = {"model": m, "s_loo": s_loo, "p_loo": smooth_loo(p, dt)}
         sig.update({f"u{i}": u, f"s{i}": s, f"ds{i}/dt": sdot, f"p{i}": p,
                     f"dp{i}/dt": smooth_derivative(p, dt)})
     if "psup" in data.ch:
         sig["psup"] = data["psup"]
-    return Baseline("actuator", t, dt, outs, sig, model_files=files)
+    return Baseline("actuator", t, dt, outs, sig, model_files=files, info={"actuators": info})
 
 
 def _ctx(t, x, v, yhat, yfeat) -> dict:
@@ -220,7 +239,8 @@ def _vertebra(data: Dataset, facets: str) -> Baseline:
         sig[f"d{pc}/dt"] = v
     sig["Fz"] = data["Fz"]
     return Baseline("vertebra", data.t, data.dt, outs, sig, load=np.maximum(0.0, -data["Fz"]),
-                    model_files=[f"vertebra_model (facets {facets})"], eiv_sensitive=True)
+                    model_files=[f"vertebra_model (facets {facets})"], eiv_sensitive=True,
+                    info={"segment": seg, "d_loo": d_loo, "W_feat": W_feat})
 
 
 # ------------------------------------------------------------------ platform
@@ -234,10 +254,16 @@ def _platform(data: Dataset) -> Baseline:
     W = np.empty((len(s), 6))
     pose = np.empty((len(s), 6))
     R, p = np.eye(3), g.p_EE0.copy()
+    M = np.empty((len(s), 6, 6))               # wrench per unit leg force: column i of J^-T
+    Rs, ps = np.empty((len(s), 3, 3)), np.empty((len(s), 3))
+    eye = np.eye(6)
     for k in range(len(s)):
         R, p, _ = ks.forward_kinematics(g, g.rho_mid + s[k], R, p)
-        W[k] = ks.wrench_of_leg_forces(g, R, p, Q[k]) - g.weight_wrench(R, p)
+        for i in range(6):
+            M[k, :, i] = ks.wrench_of_leg_forces(g, R, p, eye[i])
+        W[k] = M[k] @ Q[k] - g.weight_wrench(R, p)
         pose[k] = ks.pose_vector(R, p)
+        Rs[k], ps[k] = R, p
     pose[:, :3] -= g.p_EE0
     outs, sig = {}, {"t": data.t}
     for j, (w, pc) in enumerate(zip(WRENCH, POSE)):
@@ -248,4 +274,7 @@ def _platform(data: Dataset) -> Baseline:
         sig[f"d{pc}/dt"] = v
     for i in range(6):
         sig[f"Q{i + 1}"] = Q[:, i]
-    return Baseline("platform", data.t, data.dt, outs, sig, model_files=["platform_ctrl geometry (FK, J^T)"])
+    Q_loo = np.stack([smooth_loo(Q[:, i], data.dt) for i in range(6)], axis=1)
+    s_loo = np.stack([smooth_loo(s[:, i], data.dt) for i in range(6)], axis=1)
+    return Baseline("platform", data.t, data.dt, outs, sig, model_files=["platform_ctrl geometry (FK, J^T)"],
+                    info={"geometry": g, "M": M, "R": Rs, "p": ps, "Q_loo": Q_loo, "s_loo": s_loo})

@@ -246,15 +246,37 @@ def applicable(effect: Effect, group: str, kind: str, ctx: dict) -> bool:
     return True
 
 
+def dead_band(u: np.ndarray, centre_V: float, width_V: float) -> np.ndarray:
+    """A valve's dead band [V]: no response within +-width/2 of ``centre``, the rest shifted
+    toward it (a continuous dead zone)."""
+    d = u - centre_V
+    return centre_V + np.sign(d) * np.maximum(np.abs(d) - 0.5 * width_V, 0.0)
+
+
 def input_transform(name: str, h, u: np.ndarray, dt: float, channels: dict) -> tuple[np.ndarray, np.ndarray | None]:
-    """An input effect on the valve voltage u [V]: (u', the gain of a rising rate or None)."""
+    """An input effect on the valve voltage u [V]: (u', the gain of a rising rate or None).
+
+    ``h``: the effect's hyper-parameter (a number) or, for ``dead_band``, (centre [V], width [V]).
+    transport_delay d [s]; valve_dynamics f [Hz] (2nd order, damping 0.7); valve_lag tau [s]
+    (1st order); dead_band (centre, width) [V]; saturation_high / saturation_low: the command
+    clipped above / below h [V]; supply_variation p_ref [Pa] (a rising rate x psup / p_ref)."""
+    uc = np.ascontiguousarray(u, dtype=float)
     if name == "transport_delay":
-        return delayed(u, dt, float(h)), None
+        return delayed(uc, dt, float(h)), None
     if name == "valve_dynamics":
-        return lowpass2(np.ascontiguousarray(u, dtype=float), dt, float(h), 0.7), None
+        return lowpass2(uc, dt, float(h), 0.7), None
+    if name == "valve_lag":
+        return lowpass1(uc, dt, float(h)), None
+    if name == "dead_band":
+        c, w = (float(v) for v in h)
+        return dead_band(uc, c, w), None
+    if name == "saturation_high":
+        return np.minimum(uc, float(h)), None
+    if name == "saturation_low":
+        return np.maximum(uc, float(h)), None
     if name == "supply_variation":
         ps = np.asarray(channels["psup"], float)
-        return u, ps / float(h)
+        return uc, ps / float(h)
     raise ValueError(f"not an input effect: {name}")
 
 

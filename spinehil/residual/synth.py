@@ -238,7 +238,9 @@ def actuator_data(effects=(), duration_s: float = 60.0, seed: int = 0, model=Non
       through a second-order low-pass.
     - ``hysteresis`` (``F_c_N`` 15, ``x_c_m`` 0.5 mm): Dahl friction F_h,
       dF_h/dt = sigma ds/dt (1 - F_h/F_c sgn(ds/dt)), sigma = F_c/x_c;
-      Q = g(s, p) + F_h.
+      Q = g(s, p) - F_h (it opposes the stroke, as the truth plant's braid
+      friction: Q = spring - (F_muscle - H_s z_s), :mod:`platform_ctrl.plant`;
+      truth ``F_h`` is the force it adds, -F_h).
     - ``drift`` (``offset_N`` 12, ``tau_s`` 40): the force sensor reads an
       extra offset_N (1 - exp(-t/tau_s)).
     - ``sensor_gain`` (``gain`` 1.04, ``offset_N`` 6): the force sensor reads
@@ -327,7 +329,7 @@ def actuator_data(effects=(), duration_s: float = 60.0, seed: int = 0, model=Non
             supply["amplitude"] if supply else 0.0, supply["period_s"] if supply else 1.0,
             hyst["F_c_N"] / hyst["x_c_m"] if hyst else 0.0, hyst["F_c_N"] if hyst else 1.0)
 
-        Q = g + fh                                   # the force the muscle exerts
+        Q = g - fh           # the braid's friction opposes the stroke (the truth plant's -H_s z_s)
         Q_read = Q.copy()
         if "sensor_gain" in on:
             Q_read = on["sensor_gain"]["gain"] * Q_read + on["sensor_gain"]["offset_N"]
@@ -340,7 +342,7 @@ def actuator_data(effects=(), duration_s: float = 60.0, seed: int = 0, model=Non
         channels[f"p{i}"] = p_meas
         channels[f"s{i}"] = s + nz["s"]
         channels[f"Q{i}"] = Q_read + nz["Q"]
-        truth["actuators"][i] = {"p": p_true, "s": s, "Q": Q, "F_h": fh, "p_target": p_target,
+        truth["actuators"][i] = {"p": p_true, "s": s, "Q": Q, "F_h": -fh, "p_target": p_target,
                                  "p_range_Pa": (float(p_true.min()), float(p_true.max())),
                                  "model_p_range_Pa": tuple(mdl.p_range)}
     if record_supply:

@@ -1,0 +1,149 @@
+"""The model's hot path against cache-free and independent evaluations (docs/vertebra_model.md,
+Performance): the separation bounds that skip coal, the compiled joint Jacobians and solve,
+the packed constants."""
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from vertebra_model import kernels
+from vertebra_model.model import Segment
+
+
+SCALE = np.array([1e-3, 1e-3, 1e-3, 0.15, 0.15, 0.15])      # joint range walked [m, rad]
+
+
+def _walk(seg, rng, n, steps=40):
+    """A random pose sequence through contact and separation: straight lines in q between
+    random poses, each in ``steps`` small steps (as a 1 kHz loop sees a motion)."""
+    out = []
+    q_b = rng.uniform(-1, 1, 6) * SCALE
+    while len(out) < n:
+        q_a, q_b = q_b, rng.uniform(-1, 1, 6) * SCALE
+        for s in np.linspace(0.0, 1.0, steps, endpoint=False):
+            R, p = seg.pose_from_q(q_a + s * (q_b - q_a))
+            out.append((R, p, rng.normal(0, 1, 6) * np.array([1e-3] * 3 + [0.1] * 3)))
+    return out[:n]
+
+
+def _separation_only(seg):
+    """The segment with the plane test off: only the separation bounds skip coal."""
+    kernels.constants(seg._const)[14][:] = 0.0
+    return seg
+
+
+def _count_coal(seg):
+    calls = [0]
+    for pair in seg.facet_pairs:
+        for name in ("collide_into", "coal_contact"):
+            f = getattr(pair, name)
+
+            def counted(*a, f=f, **k):
+                calls[0] += 1
+                return f(*a, **k)
+            setattr(pair, name, counted)
+    return calls
+
+
+@pytest.mark.parametrize("facets,planes,n", [("cylinder", True, 1200), ("cylinder", False, 1200),
+                                             ("hyperellipsoid", False, 120)])
+def test_separation_bounds_change_no_wrench(params, facets, planes, n):
+    """Random pose sequences: the segment that skips coal on its separation bounds gives the
+    wrench (fast and precise) of one that asks coal whenever no plane proves the facets apart,
+    and it did skip, through contact and separation. Without the plane test (cylinders) the
+    separation bounds do all the skipping."""
+    fast, ref = Segment(params, facets=facets), Segment(params, facets=facets)
+    if not planes:
+        _separation_only(fast), _separation_only(ref)
+    ref.separation_bounds = False
+    calls_fast, calls_ref = _count_coal(fast), _count_coal(ref)
+    rng = np.random.default_rng(7)
+    states = set()
+    for k, (R, p, tw) in enumerate(_walk(fast, rng, n)):
+        precise = k % 3 == 0
+        w, w_ref = fast.wrench(R, p, tw, precise=precise), ref.wrench(R, p, tw, precise=precise)
+        np.testing.assert_allclose(w, w_ref, rtol=0, atol=1e-9 * max(1.0, np.abs(w_ref).max()))
+        states.add(tuple(ref._contacts[:, kernels.C_MODE] > 0))
+    assert len(states) >= 3, states                       # apart, one side, both sides in contact
+    assert calls_fast[0] < (1.0 if planes else 0.9) * calls_ref[0], (calls_fast[0], calls_ref[0])
+
+
+def test_separation_bound_is_below_the_distance(params):
+    """After coal found a pair apart, the bound of the next poses (its distance bound less the
+    motion since) never exceeds the distance there (coal's, at a tight tolerance)."""
+    seg = _separation_only(Segment(params))
+    rng = np.random.default_rng(3)
+    req = coal.DistanceRequest()
+    req.gjk_tolerance = 1e-12
+    checked = 0
+    for R, p, _ in _walk(seg, rng, 800):
+        seg.wrench(R, p)
+        for k, pair in enumerate(seg.facet_pairs):
+            if seg._gaps[k] > 0.0:
+                tf = coal.Transform3s(seg._R5s[k].copy(), seg._p5s[k].copy())
+                res = coal.DistanceResult()
+                coal.distance(pair.shape5, tf, pair.shape6, pair.tf6, req, res)
+                assert seg._gaps[k] <= res.min_distance, (seg._gaps[k], res.min_distance)
+                checked += 1
+    assert checked > 100
+
+
+def test_compiled_jacobians_match_pinocchio(segment):
+    rng = np.random.default_rng(1)
+    fid = segment.model.getFrameId("K5")
+    for _ in range(20):
+        q = rng.uniform(-1, 1, 6) * np.array([1e-3] * 3 + [0.5] * 3)
+        pin.computeJointJacobians(segment.model, segment.data, q)
+        J = pin.getJointJacobian(segment.model, segment.data, segment.jid, pin.ReferenceFrame.WORLD)
+        pin.updateFramePlacement(segment.model, segment.data, fid)
+        J_K5 = pin.getFrameJacobian(segment.model, segment.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        Jk = kernels.joint_jacobian(q, segment.p_D0)
+        np.testing.assert_allclose(Jk, J, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(kernels.point_jacobian(Jk, segment.data.oMf[fid].translation), J_K5,
+                                   rtol=0, atol=1e-15)
+
+
+def test_compiled_solve_matches_numpy():
+    rng = np.random.default_rng(2)
+    for n in (2, 6, 9):
+        A, b = rng.normal(size=(n, n)), rng.normal(size=n)
+        x, ok = kernels.solve(A, b)
+        assert ok
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+    A[:, 0] = 0.0
+    assert not kernels.solve(A, b)[1]
+
+
+def test_wrench_matches_the_evaluation(segment):
+    """The hot path against evaluate() and pinocchio's frame Jacobian of K5:
+    J_K5^T wrench = tau, in contact and apart."""
+    rng = np.random.default_rng(5)
+    fid = segment.model.getFrameId("K5")
+    for R, p, tw in _walk(segment, rng, 60):
+        q = segment.q_from_pose(R, p)
+        pin.computeJointJacobians(segment.model, segment.data, q)
+        pin.updateFramePlacement(segment.model, segment.data, fid)
+        J_K5 = pin.getFrameJacobian(segment.model, segment.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        tau = segment.evaluate(q, np.linalg.solve(J_K5, tw)).tau
+        w = segment.wrench(R, p, tw, precise=True)
+        np.testing.assert_allclose(J_K5.T @ w, tau, rtol=0, atol=1e-9 * max(1.0, np.abs(tau).max()))
+
+
+def test_packed_constants_are_live(params):
+    """The attributes the compiled path reads are views of its packed constants: changing one
+    changes the wrench, restoring it restores the wrench."""
+    seg = Segment(params)
+    for qx, qy, qz in ((0.0, -0.06, 0.05), (0.0, -0.06, -0.05), (0.05, -0.06, 0.0), (0.0, -0.1, 0.1)):
+        R, p = seg.pose_from_q(np.array([0.0, 0.0, -2e-4, qx, qy, qz]))
+        w0 = seg.wrench(R, p)
+        if seg._lig_out[:, 2].max() > 0.0 and seg._fac_out[:, kernels.O_F].max() > 0.0:
+            break
+    else:
+        pytest.fail("no pose with a taut ligament and a facet in contact")
+    for arr in (seg.lig_l0, seg._disc_k, seg._law, seg.lig_curves.F):
+        keep = arr.copy()
+        arr *= 0.9
+        assert np.abs(seg.wrench(R, p) - w0).max() > 1e-6
+        arr[...] = keep
+        np.testing.assert_array_equal(seg.wrench(R, p), w0)
