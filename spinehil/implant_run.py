@@ -318,7 +318,7 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     ``calibration``, ``params`` (also the predictions' tissues), ``rig_truth``,
     ``rig_sensor_error``); ``watch(lockstep)``: called after every tick."""
     from platform_ctrl.plant import Effects
-    from spinehil.hil.assembly import build
+    from spinehil.hil.assembly import build, tissue_params
     from spinehil.hil.lockstep import Lockstep
     from spinehil.hil.specimens import implant_name, implant_of
 
@@ -328,6 +328,8 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     name = implant_name(proto, implant)
     rig_implant = implant_of(name=name)
     hil_options = dict(hil_options or {})
+    if hil_options.get("params") is None:
+        hil_options["params"] = tissue_params(proto)    # the tissues the protocol names (predictions too)
     ls = Lockstep(build("implant", proto, implant=rig_implant, effects=Effects.parse(effects), seed=seed,
                         **hil_options))
     tap = ExtremeTap(proto, ls)

@@ -34,6 +34,7 @@ import numpy as np
 
 from spinehil.core.errors import SolverError
 from spinehil.core.files import write_atomic
+from spinehil.core.progress import bar
 from vertebra_model import params_path
 from vertebra_model.model import Segment
 from vertebra_model.parameters import SIDES, THESIS_SET, SegmentParams, load_params
@@ -192,9 +193,11 @@ def calibrate(base_name: str = THESIS_SET, cases=FIT_CASES, fitted: dict = FITTE
     x0 = np.array([fitted[n][1] for n in names])
     steps = np.array([fitted[n][2] for n in names])
     calls = [0]
+    pb = bar(total=60, desc="calibrate: validation runs", unit="run")   # max_nfev (+ the Jacobian's)
 
     def fun(x):
         calls[0] += 1
+        pb.update()
         try:
             return _evaluate(dict(zip(names, x)), base, h, cases)
         except SolverError:  # a trial the solver cannot carry: a large residual steers the fit away
@@ -202,6 +205,7 @@ def calibrate(base_name: str = THESIS_SET, cases=FIT_CASES, fitted: dict = FITTE
 
     fit = least_squares(fun, x0, bounds=(lo, hi), x_scale=hi - lo, diff_step=steps / (hi - lo) / 4,
                         max_nfev=60)
+    pb.close()
     values = {n: float(round(v, 4)) for n, v in zip(names, fit.x)}
     r = _evaluate(values, base, h, cases)
     J = jacobian(values, base, h, cases, fitted)
@@ -308,8 +312,9 @@ def sensitivity(facets: str = "cylinder", params: str | Path | None = None) -> d
         return {c["name"]: c["model"] for c in res["cases"]}
 
     base = run({})
+    variations = sensitivity_variations(load_params(name))
     rows = [{"unknown": u, "value": label, "results": run(ov)}
-            for u, label, ov in sensitivity_variations(load_params(name))]
+            for u, label, ov in bar(variations, total=len(variations), desc="sensitivity", unit="variation")]
     return {"facets": facets, "parameters": str(name), "baseline": base, "rows": rows,
             "units": {c.name: ("mm" if c.main in ("x", "y", "z") else "deg")
                       for c in load_cases().cases},

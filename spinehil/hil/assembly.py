@@ -123,6 +123,11 @@ def build(mode: str | None, protocol=None, *, facets: str = "cylinder", controll
         want = tuple(r for r in want if r in picked)
     codec = Codec(key, run_id)
     g = load_platform() if geometry is None else geometry
+    if params is None and mode == "implant":
+        params = tissue_params(protocol)
+    if T_0K5 is None and params is not None:
+        from spinehil.hil.nodes import reference_K5
+        T_0K5 = reference_K5(g, params)          # the slot and the model at these tissues' unloaded pose
     effects = Effects() if effects is None else effects
     if mode == "implant" and ("rig" in want or "model" in want):
         implant = implant_of(protocol, implant) if implant is None or isinstance(implant, str) else implant
@@ -181,6 +186,12 @@ def _controller(g, codec: Codec, protocol, controller: str, effects, models, dea
     deadlines = {"sensors": deadline_s, "wrench": deadline_s, "state": deadline_s}
     return lambda: ControllerNode(g, models, codec, controller, limits=limits, deadlines=deadlines,
                                   expect_noise=effects.sensors, calibration=calibration)
+
+
+def tissue_params(protocol):
+    """The vertebra parameter set an implant protocol names for the tissues the model renders
+    around the implant (``[specimen] params``), else None (the default set)."""
+    return getattr(getattr(protocol, "specimen", None), "params", None)
 
 
 def _model(g, codec: Codec, mode: str, facets: str, implant, takeover: bool, params=None, T_0K5=None):

@@ -3,9 +3,8 @@
 Before anything starts, the protocol's predicted motion is checked (:mod:`spinehil.hil.preflight`).
 The processes (each ``python -m spinehil.hil.realtime NODE`` or
 ``python -m spinehil.hil.recorder``) get a fresh run token (a random HMAC key in a
-0600 file in the run folder) and a fresh run id; each listens on its own free loopback port
-and connects to the supervisor's and to those of the processes started before it (the peer
-mesh is given whole, not left to Zenoh's gossip discovery). The supervisor starts the protocol once every
+0600 file in the run folder) and a fresh run id; the supervisor listens on a free loopback port
+and the others connect to it. The supervisor starts the protocol once every
 process of the run has declared its liveliness token. This process shows the
 progress live, stops everything at the end (SIGTERM; SIGKILL after 5 s),
 summarises the recording, exports it to CSV and plots target against
@@ -108,9 +107,6 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     nodes = [r for r in roles(mode) if r != "supervisor"]        # rig, controller[, model]
     names = nodes[:2] + ["recorder"] + nodes[2:]
     rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
-    # every link of the peer mesh given, not left to gossip discovery: a process's link to the
-    # recorder that never formed once cost a recording every message of that process
-    mesh = {n: f"tcp/127.0.0.1:{free_port()}" for n in names}
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.time()
     if router:
@@ -143,8 +139,6 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         else:
             args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
                     *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
-        if not router:      # the explicit mesh: each listens on its own port, connects to the earlier ones
-            args += ["--listen", mesh[n], *(a for m in names[:names.index(n)] for a in ("--connect", mesh[m]))]
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
     live = None
     if live_port is not None:      # the Foxglove live view: reads the recording; outside procs, the run does not wait for it

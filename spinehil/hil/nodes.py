@@ -31,6 +31,7 @@ Plus the platform's own weight in every mode (the legs carry it).
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass
 
@@ -367,11 +368,15 @@ class ModelNode:
         return [("wrench", out)]
 
 
-def reference_K5(geometry) -> tuple[np.ndarray, np.ndarray]:
-    """K5 in K0: the segment's unloaded equilibrium relative to K6 at the neutral TCP."""
+def reference_K5(geometry, params=None) -> tuple[np.ndarray, np.ndarray]:
+    """K5 in K0: the segment's unloaded equilibrium relative to K6 at the neutral TCP;
+    ``params``: its vertebra parameter set (a name, TOML path or loaded set; default the
+    shipped default)."""
     from vertebra_model.model import Segment
+    from vertebra_model.parameters import load_params
     from vertebra_model.statics import solve_equilibrium
-    seg = Segment()
+    seg = Segment() if params is None else Segment(load_params(params) if isinstance(params, (str, os.PathLike))
+                                                   else params)
     eq = solve_equilibrium(seg, seg.load(np.zeros(3), np.zeros(3)))
     R56, p56 = seg.pose_from_q(eq.q)
     return R56.copy(), geometry.p_EE0 + p56

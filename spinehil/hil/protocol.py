@@ -143,7 +143,9 @@ class Specimen:
     """What the simulated rig carries: ``shaft`` (rigid, fixed end effector, thesis 5.3),
     ``spring`` (linear 6x6 ``stiffness`` [N/m, Nm/rad], diagonal), ``c5c6`` (the
     vertebra model, parameter set ``params``), or in implant mode a model implant
-    (``elastomeric``, ``ball_socket``: :mod:`vertebra_model.implants`, defaults)."""
+    (``elastomeric``, ``ball_socket``: :mod:`vertebra_model.implants`, defaults; ``params``:
+    the vertebra parameter set of the tissues the model renders around it, default the
+    shipped default set)."""
 
     type: str
     description: str = ""
@@ -613,8 +615,8 @@ def _read_specimen(r: _Reader, tbl: Any) -> Specimen:
     allowed = {"shaft": ("type", "description"),
                "spring": ("type", "description") + tuple(STIFFNESS_KEYS),
                "c5c6": ("type", "description", "params"),
-               "elastomeric": ("type", "description"),       # implants (vertebra_model.implants,
-               "ball_socket": ("type", "description")}[typ]  # default parameters)
+               "elastomeric": ("type", "description", "params"),    # implants (vertebra_model.implants,
+               "ball_socket": ("type", "description", "params")}[typ]  # default parameters; params: the tissues')
     required = tuple(STIFFNESS_KEYS) if typ == "spring" else ()
     names = r.check_keys(tbl, allowed, f"{label} (type {typ!r})", required=required)
     desc = r.string(tbl, names["description"], label) if "description" in names else ""

@@ -497,6 +497,8 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
               "reasons": node.inbox.reasons, **loop.counts(), "rt_priority": rt}
     if a.node == "controller":
         report["safe_reason"] = node.guard.reason
+    if getattr(node, "hold", None) is not None and a.node == "rig":
+        report["hold"] = {"reason": node.hold, "t": node.t_hold}
     print(json.dumps(report), flush=True)
     return 0
 
