@@ -193,7 +193,8 @@ def _bench_residual(args) -> int:
 def _bench_population(args) -> int:
     """The population study on 1 and 2 local Dask workers (spinehil.bench_population)."""
     from spinehil.bench_population import bench_population, format_bench
-    res = bench_population(n=args.n if args.n is not None else 8, seed=args.seed)
+    res = bench_population(n=args.n if args.n is not None else 8, protocol=args.protocol,
+                           implant=args.implant, seed=args.seed)
     print(_machine(res["machine"], python=True))
     print(format_bench(res))
     _json_out(args.json, res)
@@ -884,6 +885,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="loop: every process in zenoh client mode through a router process (docs/interfaces.md)")
     b.add_argument("--freq-hz", help="stability: comma list of load-cycle frequencies [Hz] at which the rendering "
                                      "error is measured too (one more x1 run each; default: the files' own only)")
+    b.add_argument("--protocol", help="population: each specimen also runs this protocol in lockstep "
+                                      "(default: the Moroney statics only)")
+    b.add_argument("--implant", choices=["elastomeric", "ball_socket"], help="population: the implant of --protocol")
     b.add_argument("--modes", default="virtual,implant,wrench",
                    help="stability: comma list of the protocol modes to run (default all three)")
     b.set_defaults(func=cmd_bench)
