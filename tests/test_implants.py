@@ -439,7 +439,8 @@ def test_rendering_within_target(protocol, freq, cycles):
     of what the model renders (the implanted segment, or the intact one in virtual mode)."""
     from spinehil.implant_run import implant_test, virtual_test
     run = virtual_test if protocol.startswith("pure_moment") else implant_test
-    res = run(protocol, freq_hz=freq, cycles=cycles)
+    # the set the table above was measured with (the default set's figures: docs/hil.md)
+    res = run(protocol, freq_hz=freq, cycles=cycles, hil_options={"params": "de_jager_1996"})
     key = f"{freq:g}"
     assert res["max_error_deg"]
     worst = {m: by_f[key] for m, by_f in res["max_error_deg"].items()}
