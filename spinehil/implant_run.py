@@ -318,6 +318,7 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     ``calibration``, ``params`` (also the predictions' tissues), ``rig_truth``,
     ``rig_sensor_error``); ``watch(lockstep)``: called after every tick."""
     from platform_ctrl.plant import Effects
+    from spinehil.core.progress import bar
     from spinehil.hil.assembly import build, tissue_params
     from spinehil.hil.lockstep import Lockstep
     from spinehil.hil.specimens import implant_name, implant_of
@@ -333,17 +334,20 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     ls = Lockstep(build("implant", proto, implant=rig_implant, effects=Effects.parse(effects), seed=seed,
                         **hil_options))
     tap = ExtremeTap(proto, ls)
+    pb = bar(total=int(round(tap.t_end / ls.dt)), desc=f"implant test {proto.name} (simulated ms)", unit="ms",
+             show=progress)
 
     def on_tick(l):
         tap(l)
         if watch is not None:
             watch(l)
-        if progress and l.k in tap.todo:
-            print(f"  t = {l.now:6.2f} s  sampled", flush=True)
+        if l.k % 100 == 0:
+            pb.update(100)
 
     ls.sup.arm()
     ls.sup.start(0.0)
     ls.run(tap.t_end, on_tick)
+    pb.close()
     if ls.ctrl.guard.reason is not None:
         raise InputError(f"the implant run ended in the safe state: {ls.ctrl.guard.reason}")
 
