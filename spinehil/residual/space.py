@@ -491,13 +491,12 @@ def gap_segment(seg_cls):
     return GapSegment
 
 
-def vertebra_sensitivities(base) -> dict[str, np.ndarray]:
-    """d(load)/d(parameter) at the leave-one-out smoothed pose, (n, 6) per element parameter:
-    stiffness scales per ligament and disc direction and of the facets (d/d ln k: exact, the
-    wrench is linear in them), a ligament's reference length (d/d ln l0) and the facet gap
-    (d/d gap [1/m]) by finite differences. Every VERTEBRA_DECIMATE-th sample, interpolated."""
-    from vertebra_model.model import Segment
+def _decimated_poses(base):
+    """A gap-adjustable copy of the record's segment, the indices of every VERTEBRA_DECIMATE-th
+    sample (and the last), the record's length, and C5's pose (R, p [m] in K6) at those samples
+    from the leave-one-out smoothed displacement."""
     from spinehil.core.spatial import bryant_matrix
+    from vertebra_model.model import Segment
     seg0 = base.info["segment"]
     seg = gap_segment(Segment)(seg0.params, seg0.facet_model)
     d = base.info["d_loo"]
@@ -505,6 +504,15 @@ def vertebra_sensitivities(base) -> dict[str, np.ndarray]:
     idx = np.unique(np.r_[np.arange(0, n, VERTEBRA_DECIMATE), n - 1])
     r0 = seg.params.r_K6_K5
     poses = [(np.ascontiguousarray(bryant_matrix(d[k, 3:]) @ seg.R0), d[k, :3] + r0) for k in idx]
+    return seg, idx, n, poses
+
+
+def vertebra_sensitivities(base) -> dict[str, np.ndarray]:
+    """d(load)/d(parameter) at the leave-one-out smoothed pose, (n, 6) per element parameter:
+    stiffness scales per ligament and disc direction and of the facets (d/d ln k: exact, the
+    wrench is linear in them), a ligament's reference length (d/d ln l0) and the facet gap
+    (d/d gap [1/m]) by finite differences. Every VERTEBRA_DECIMATE-th sample, interpolated."""
+    seg, idx, n, poses = _decimated_poses(base)
 
     def load_all():
         return np.array([-seg.wrench(R, p) for R, p in poses])
@@ -542,18 +550,10 @@ def vertebra_gap_change(base, gap_m: float) -> np.ndarray:
     """The load's change (n, 6) when the facet gap widens by ``gap_m`` [m] (negative: closes),
     the segment re-evaluated (the contact is lost or gained: no linearisation), every
     VERTEBRA_DECIMATE-th sample, interpolated."""
-    from vertebra_model.model import Segment
-    from spinehil.core.spatial import bryant_matrix
     cache = base.info.setdefault("_gap", {})
     if "seg" not in cache:
-        seg0 = base.info["segment"]
-        seg = gap_segment(Segment)(seg0.params, seg0.facet_model)
-        d = base.info["d_loo"]
-        n = len(d)
-        idx = np.unique(np.r_[np.arange(0, n, VERTEBRA_DECIMATE), n - 1])
-        r0 = seg.params.r_K6_K5
-        cache["poses"] = [(np.ascontiguousarray(bryant_matrix(d[k, 3:]) @ seg.R0), d[k, :3] + r0) for k in idx]
-        cache.update(seg=seg, idx=idx, n=n)
+        seg, idx, n, poses = _decimated_poses(base)
+        cache.update(seg=seg, idx=idx, n=n, poses=poses)
         cache["W0"] = np.array([-seg.wrench(R, p) for R, p in cache["poses"]])
     seg, idx, n = cache["seg"], cache["idx"], cache["n"]
     seg.facet_gap = float(gap_m)
