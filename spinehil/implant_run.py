@@ -283,6 +283,16 @@ class ExtremeTap:
         return rows
 
 
+def run_to_end(ls, seconds: float, on_tick, what: str) -> None:
+    """Arm and start a lockstep run, run it ``seconds`` [s] with ``on_tick`` after every tick;
+    InputError naming ``what`` run when it ended in the safe state."""
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(seconds, on_tick)
+    if ls.ctrl.guard.reason is not None:
+        raise InputError(f"the {what} run ended in the safe state: {ls.ctrl.guard.reason}")
+
+
 def virtual_test(protocol_name: str, effects: str = "all", seed: int = 0, freq_hz: float | None = None,
                  cycles: int | None = None, hil_options: dict | None = None) -> dict:
     """A virtual-mode protocol (the model renders the whole segment, nothing in the slot) in
@@ -297,11 +307,7 @@ def virtual_test(protocol_name: str, effects: str = "all", seed: int = 0, freq_h
     hil_options = dict(hil_options or {})
     ls = Lockstep(build("virtual", proto, effects=Effects.parse(effects), seed=seed, **hil_options))
     tap = ExtremeTap(proto, ls)
-    ls.sup.arm()
-    ls.sup.start(0.0)
-    ls.run(tap.t_end, tap)
-    if ls.ctrl.guard.reason is not None:
-        raise InputError(f"the virtual run ended in the safe state: {ls.ctrl.guard.reason}")
+    run_to_end(ls, tap.t_end, tap, "virtual")
     rows = tap.virtual_rows(hil_options.get("params"))
     key = frequency_key(proto, freq_hz)
     return {"protocol": proto.name, "mode": "virtual", "effects": effects, "frequency": key,
@@ -344,12 +350,10 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
         if l.k % 100 == 0:
             pb.update(100)
 
-    ls.sup.arm()
-    ls.sup.start(0.0)
-    ls.run(tap.t_end, on_tick)
-    pb.close()
-    if ls.ctrl.guard.reason is not None:
-        raise InputError(f"the implant run ended in the safe state: {ls.ctrl.guard.reason}")
+    try:
+        run_to_end(ls, tap.t_end, on_tick, "implant")
+    finally:
+        pb.close()
 
     rows = tap.implant_rows(name, hil_options.get("params"))
     key = frequency_key(proto, freq_hz)

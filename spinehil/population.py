@@ -239,7 +239,7 @@ def _lockstep(proto, mode: str, implant: str | None, params, effects: str, seed:
     from platform_ctrl.plant import Effects
     from spinehil.hil.assembly import build
     from spinehil.hil.lockstep import Lockstep
-    from spinehil.implant_run import AXES, ExtremeTap, _motion
+    from spinehil.implant_run import AXES, ExtremeTap, _motion, run_to_end
     from vertebra_model.implants import (
         implanted_equilibrium,
         intact_equilibrium,
@@ -254,11 +254,7 @@ def _lockstep(proto, mode: str, implant: str | None, params, effects: str, seed:
                         effects=Effects.parse(effects), seed=seed, params=params, geometry=g,
                         T_0K5=(R, g.p_EE0 + p)))
     tap = ExtremeTap(proto, ls)
-    ls.sup.arm()
-    ls.sup.start(0.0)
-    ls.run(tap.t_end, tap)
-    if ls.ctrl.guard.reason is not None:
-        raise InputError(f"the {mode} run ended in the safe state: {ls.ctrl.guard.reason}")
+    run_to_end(ls, tap.t_end, tap, mode)
     if mode == "implant":
         # the chain of implanted equilibria starts at the implanted (reference) pose, unloaded
         tissues, pred = Segment(params, disc=False), _implant_at(implant, intact)
