@@ -100,7 +100,10 @@ def fk_kernel(rho_meas, R0, p0, a, b, h_EE, u0, tol, max_it):
             for i in range(6):
                 c = (R[0, :] * u[i, 0] + R[1, :] * u[i, 1] + R[2, :] * u[i, 2]) @ u0[i]
                 ang = max(ang, math.acos(min(1.0, max(-1.0, c))))
-            return R, p, it, res, np.linalg.svd(Js)[1][-1], ang, Jinv
+            # smallest singular value from the Gram matrix's smallest eigenvalue (a third
+            # of an SVD's cost; squared, it loses nothing at the 1e-3 threshold)
+            sigma_min = math.sqrt(max(np.linalg.eigvalsh(Js.T @ Js)[0], 0.0))
+            return R, p, it, res, sigma_min, ang, Jinv
         if it == max_it:
             break
         t = np.linalg.solve(Jinv, r)

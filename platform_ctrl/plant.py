@@ -246,16 +246,62 @@ def advance_testbed(P, X, buf, k0, u_V, p_sup_abs, mech, dt, n):
 
 
 @njit(cache=True)
+def _mv3(A, v):
+    """A v for a 3x3 A (a loop: numba's @ calls BLAS, ~0.3 us each on this size)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
+    return out
+
+
+@njit(cache=True)
+def _mm3(A, B):
+    """A B for 3x3 A, B."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit(cache=True)
+def _mmt3(A, B):
+    """A B^T for 3x3 A, B."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]
+    return out
+
+
+@njit(cache=True)
+def _solve3(A, b):
+    """A^-1 b for a 3x3 A (Cramer's rule; the platform's inertia, well conditioned)."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    out = np.empty(3)
+    out[0] = (c00 * b[0] + (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * b[1]
+              + (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * b[2]) / det
+    out[1] = (c01 * b[0] + (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * b[1]
+              + (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * b[2]) / det
+    out[2] = (c02 * b[0] + (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * b[1]
+              + (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * b[2]) / det
+    return out
+
+
+@njit(cache=True)
 def platform_rates(R, p_EE, v_c, om, a, b, h_EE, com_P):
     """Leg lengths, unit vectors, joint points and stroke rates of the platform state."""
     B, rho, uvec = _legs(R, p_EE, a, b, h_EE)
-    c = p_EE + R @ (com_P - np.array([0.0, 0.0, h_EE]))
+    c = p_EE + _mv3(R, com_P - np.array([0.0, 0.0, h_EE]))
     rate = np.empty(6)
     for i in range(6):
-        r = B[i] - c
-        vb = v_c + np.array([om[1] * r[2] - om[2] * r[1], om[2] * r[0] - om[0] * r[2],
-                             om[0] * r[1] - om[1] * r[0]])
-        rate[i] = uvec[i] @ vb
+        r0, r1, r2 = B[i, 0] - c[0], B[i, 1] - c[1], B[i, 2] - c[2]
+        rate[i] = (uvec[i, 0] * (v_c[0] + om[1] * r2 - om[2] * r1)
+                   + uvec[i, 1] * (v_c[1] + om[2] * r0 - om[0] * r2)
+                   + uvec[i, 2] * (v_c[2] + om[0] * r1 - om[1] * r0))
     return rho, uvec, B, c, rate
 
 
@@ -264,24 +310,38 @@ def platform_wrench_accel(R, p_EE, v_c, om, Q, w_spec, a, b, h_EE, com_P, mass, 
     """COM and angular acceleration (K0) of the platform under leg forces Q [N] and
     a specimen wrench w_spec at the TCP (K0 axes) (Newton-Euler about the COM)."""
     B, rho, uvec = _legs(R, p_EE, a, b, h_EE)
-    c = p_EE + R @ (com_P - np.array([0.0, 0.0, h_EE]))
+    c = p_EE + _mv3(R, com_P - np.array([0.0, 0.0, h_EE]))
+    return _wrench_accel(R, p_EE, om, Q, w_spec, B, uvec, c, mass, I_P, g_z)
+
+
+@njit(cache=True)
+def _wrench_accel(R, p_EE, om, Q, w_spec, B, uvec, c, mass, I_P, g_z):
+    """:func:`platform_wrench_accel` given the joints B, leg unit vectors and COM c of the pose."""
     F = np.zeros(3)
     M = np.zeros(3)
     for i in range(6):
-        f = Q[i] * uvec[i]
-        F += f
-        r = B[i] - c
-        M += np.array([r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]])
-    F += w_spec[:3]
-    r = p_EE - c
-    f = w_spec[:3]
-    M += w_spec[3:] + np.array([r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2],
-                                r[0] * f[1] - r[1] * f[0]])
-    F[2] += mass * g_z
-    Iw = R @ I_P @ R.T
-    h = Iw @ om
-    gyro = np.array([om[1] * h[2] - om[2] * h[1], om[2] * h[0] - om[0] * h[2], om[0] * h[1] - om[1] * h[0]])
-    return F / mass, np.linalg.solve(Iw, M - gyro)
+        f0, f1, f2 = Q[i] * uvec[i, 0], Q[i] * uvec[i, 1], Q[i] * uvec[i, 2]
+        F[0] += f0
+        F[1] += f1
+        F[2] += f2
+        r0, r1, r2 = B[i, 0] - c[0], B[i, 1] - c[1], B[i, 2] - c[2]
+        M[0] += r1 * f2 - r2 * f1
+        M[1] += r2 * f0 - r0 * f2
+        M[2] += r0 * f1 - r1 * f0
+    r0, r1, r2 = p_EE[0] - c[0], p_EE[1] - c[1], p_EE[2] - c[2]
+    f0, f1, f2 = w_spec[0], w_spec[1], w_spec[2]
+    F[0] += f0
+    F[1] += f1
+    F[2] += f2 + mass * g_z
+    M[0] += w_spec[3] + r1 * f2 - r2 * f1
+    M[1] += w_spec[4] + r2 * f0 - r0 * f2
+    M[2] += w_spec[5] + r0 * f1 - r1 * f0
+    Iw = _mmt3(_mm3(R, I_P), R)
+    h = _mv3(Iw, om)
+    M[0] -= om[1] * h[2] - om[2] * h[1]
+    M[1] -= om[2] * h[0] - om[0] * h[2]
+    M[2] -= om[0] * h[1] - om[1] * h[0]
+    return F / mass, _solve3(Iw, M)
 
 
 @njit(cache=True)
@@ -319,19 +379,23 @@ def advance_platform(P, X, buf, k0, u_V, p_sup_abs, st, geo, spec, dt, n):
         for i in range(6):
             Q[i] = actuator_substep(P[i], X[i], buf[i], k, u_V[i], rho[i] - rho_op, rate[i],
                                     p_sup_abs, dt)
-        r = p_EE - c
+        r0, r1, r2 = p_EE[0] - c[0], p_EE[1] - c[1], p_EE[2] - c[2]
         x[:3] = p_EE - p_ref
-        x[3:] = so3_log(R @ R_ref.T)
-        tw[:3] = v_c + np.array([om[1] * r[2] - om[2] * r[1], om[2] * r[0] - om[0] * r[2],
-                                 om[0] * r[1] - om[1] * r[0]])
+        x[3:] = so3_log(_mmt3(R, R_ref))
+        tw[0] = v_c[0] + om[1] * r2 - om[2] * r1
+        tw[1] = v_c[1] + om[2] * r0 - om[0] * r2
+        tw[2] = v_c[2] + om[0] * r1 - om[1] * r0
         tw[3:] = om
-        w_spec = w_ref - K @ x - D @ tw
-        acc, alpha = platform_wrench_accel(R, p_EE, v_c, om, Q, w_spec, a, b, h_EE, com_P, mass, I_P, g_z)
+        w_spec = w_ref.copy()
+        for i in range(6):
+            for j in range(6):
+                w_spec[i] -= K[i, j] * x[j] + D[i, j] * tw[j]
+        acc, alpha = _wrench_accel(R, p_EE, om, Q, w_spec, B, uvec, c, mass, I_P, g_z)
         v_c = v_c + dt * acc
         om = om + dt * alpha
-        Rn = so3_exp(om * dt) @ R
+        Rn = _mm3(so3_exp(om * dt), R)
         c_new = c + dt * v_c
-        p_new = c_new - Rn @ (com_P - np.array([0.0, 0.0, h_EE]))
+        p_new = c_new - _mv3(Rn, com_P - np.array([0.0, 0.0, h_EE]))
         st[0:3] = p_new
         st[3:12] = Rn.ravel()
         st[12:15] = v_c
@@ -341,6 +405,23 @@ def advance_platform(P, X, buf, k0, u_V, p_sup_abs, st, geo, spec, dt, n):
 
 
 # ------------------------------------------------------------------ sensors and supply
+
+@njit(cache=True)
+def _adc(Q, p_rel, s, offsets, noise, sd, ranges, lsb):
+    """The channels (Q, p, s) of each actuator through offset, noise (``noise`` standard normal,
+    scaled by ``sd``), saturation at ``ranges`` and the A/D's ``lsb``: (Q, p, s, saturated (n, 3))."""
+    n = Q.shape[0]
+    y = np.empty((3, n))
+    sat = np.zeros((n, 3), np.bool_)
+    for i in range(n):
+        true = (Q[i], p_rel[i], s[i])
+        for j in range(3):
+            lo, hi = ranges[j, 0], ranges[j, 1]
+            v = true[j] + offsets[i, j] + noise[i, j] * sd[j]
+            sat[i, j] = v <= lo or v >= hi
+            v = min(max(v, lo), hi)
+            y[j, i] = lo + np.round((v - lo) / lsb[j]) * lsb[j]
+    return y[0], y[1], y[2], sat
 
 @dataclass
 class SensorModel:
@@ -365,15 +446,10 @@ class SensorModel:
 
     def sample(self, Q: np.ndarray, p_rel: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
         """Measured (Q [N], p [Pa], s [m]) and a saturation flag per channel (n, 3)."""
-        true = np.stack([Q, p_rel, s], axis=1)
         if not self.on:
             return Q.copy(), p_rel.copy(), s.copy(), np.zeros((self.n, 3), bool)
-        y = true + self.offsets + self.rng.normal(0.0, 1.0, (self.n, 3)) * (self.acc / 5.0)
-        lo, hi = self.ranges[:, 0], self.ranges[:, 1]
-        sat = (y <= lo) | (y >= hi)
-        y = np.clip(y, lo, hi)
-        y = lo + np.round((y - lo) / self.lsb) * self.lsb
-        return y[:, 0], y[:, 1], y[:, 2], sat
+        return _adc(Q, p_rel, s, self.offsets, self.rng.normal(0.0, 1.0, (self.n, 3)), self.acc / 5.0,
+                    self.ranges, self.lsb)
 
 
 class Supply:
@@ -386,9 +462,19 @@ class Supply:
         self.amp = 0.5 * (s["p_max"] - s["p_min"]) / 3.0 if on else 0.0
         self.w = 2 * math.pi / rng.uniform(s["period_min"], s["period_max"], 3)
         self.ph = rng.uniform(0, 2 * math.pi, 3)
+        self._terms = list(zip(self.w.tolist(), self.ph.tolist()))
 
     def __call__(self, t: float) -> float:
-        return self.mid + self.amp * float(np.sin(self.w * t + self.ph).sum())
+        return self.mid + self.amp * sum(math.sin(w * t + ph) for w, ph in self._terms)
+
+
+@njit(cache=True)
+def _valve_input(u):
+    """Valve set-points [V] clipped to 0..10 V, a non-finite one at the valve's 5 V mid position."""
+    out = np.empty(u.shape[0])
+    for i in range(u.shape[0]):
+        out[i] = min(max(u[i], 0.0), 10.0) if math.isfinite(u[i]) else 5.0
+    return out
 
 
 # ------------------------------------------------------------------ thin stateful wrappers
@@ -419,7 +505,7 @@ class _ActuatorBank:
             raise InputError(f"valve command: expected {self.Q.size} voltages, got {u.size}")
         # a NaN command is a broken controller: the valve's own fail-safe is its
         # mid position (Festo MPYE operating instructions), 5 V.
-        return np.where(np.isfinite(u), np.clip(u, 0.0, 10.0), 5.0)
+        return _valve_input(u)
 
     def set_pressure(self, p_rel: np.ndarray) -> None:
         """Start from a given relative muscle pressure [Pa] (a pre-inflated muscle)."""

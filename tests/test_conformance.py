@@ -45,7 +45,7 @@ def independent_rig(argv):
     """A rig driver written from spinehil/hil/schema.json and docs/interfaces.md alone: a minimal
     plant (each leg's pressure relaxes towards a function of its valve voltage, the force follows
     the pressure), 1 kHz sensors, the newest valid valves applied, a latched hold on command loss
-    with the safe flag and one event, a heartbeat every 2 ms and its liveliness token.
+    with the safe flag and one event, a heartbeat every 20 ms and its liveliness token.
 
     ``--variant`` breaks it on purpose: ``no-hold`` (never holds), ``reuse-seq`` (every 200th
     sensors message repeats the seq before), ``no-latch`` (valid valves end the hold),
@@ -212,9 +212,9 @@ def independent_rig(argv):
         if not (a.variant == "reuse-seq" and k % 200 == 0):
             seq += 1
         t = now - t0
-        if t - t_hb >= 0.002:
+        if t - t_hb >= 0.02:
             t_hb = t
-            heart.put(pack("heartbeat", seq_hb, t, {"period": [0.002]}))
+            heart.put(pack("heartbeat", seq_hb, t, {"period": [0.02]}))
             seq_hb += 1
     token.undeclare()
     sub.undeclare()
@@ -255,8 +255,8 @@ def _rig_recording(hold_ms=16.0, flag_at=None, reuse_at=None, unlatch=False, q_d
     for j in range(events):
         ev.append(cf.Rx(t_hold + 3e-4 + j * 0.1, rc.encode("event", j, t_hold, {"code": [9], "t_event": [t_hold]},
                                                             flags=FLAG_SAFE)))
-    hb = [cf.Rx(i * 2e-3, rc.encode("heartbeat", i, i * 2e-3, {"period": [0.002]}, t_send_ns=int(1e15 + i * 2e6)))
-          for i in range(int(m["end"] / 2e-3))]
+    hb = [cf.Rx(i * 0.02, rc.encode("heartbeat", i, i * 0.02, {"period": [0.02]}, t_send_ns=int(1e15 + i * 2e7)))
+          for i in range(int(m["end"] / 0.02))]
     rec = cf.Recording("rig", rx={"sensors": rx, "event": ev, "heartbeat": hb}, marks=m,
                        alive=[(0.0, "put")], settings={"deadline_s": deadline_s, "duration_s": d})
     return rec
@@ -343,8 +343,8 @@ def _model_recording(skip_every=0, latency=1e-3, alien=False, wrong_t=False, dea
         rx.append(cf.Rx(t + latency, mc.encode("wrench", seq_w, t + (1e-3 if wrong_t and i == 900 else 0.0),
                                                {"wrench": np.zeros(6), "pose_seq": [ps]})))
         seq_w += 1
-    hb = [cf.Rx(i * 2e-3, mc.encode("heartbeat", i, i * 2e-3, {"period": [0.002]}, t_send_ns=int(1e15 + i * 2e6)))
-          for i in range(1250)]
+    hb = [cf.Rx(i * 0.02, mc.encode("heartbeat", i, i * 0.02, {"period": [0.02]}, t_send_ns=int(1e15 + i * 2e7)))
+          for i in range(125)]
     return cf.Recording("model", rx={"wrench": rx, "heartbeat": hb}, tx={"pose": poses},
                         marks={"settle": 0.0, "measure": 0.5, "end": 2.5}, alive=[(0.0, "put")],
                         settings={"deadline_s": deadline_s})
@@ -391,8 +391,8 @@ def _controller_recording(fault="safe-flag", fault_ms=1.0, fx_error=0.0, u_max=6
             rx["status"].append(cf.Rx(tf, cc.encode("status", seq, m["sensors_last"], {
                 "target": np.zeros(6), "measured": np.zeros(6), "Q_target": np.zeros(6), "loop_dt": [0.0],
                 "latency": [0.0], "target_age": [0.0], "fault": [1.0]}, flags=FLAG_SAFE)))
-    rx["heartbeat"] = [cf.Rx(i * 2e-3, cc.encode("heartbeat", i, i * 2e-3, {"period": [0.002]},
-                                                 t_send_ns=int(1e15 + i * 2e6))) for i in range(2000)]
+    rx["heartbeat"] = [cf.Rx(i * 0.02, cc.encode("heartbeat", i, i * 0.02, {"period": [0.02]},
+                                                 t_send_ns=int(1e15 + i * 2e7))) for i in range(200)]
     return cf.Recording("controller", rx=rx, tx={"sensors": sensors}, marks=m, alive=[(0.0, "put")],
                         settings={"deadline_s": deadline_s, "fault": fault})
 

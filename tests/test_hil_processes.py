@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from spinehil.hil.launcher import free_port
+from spinehil.hil.launcher import READY, free_port, peer_links, wait_ready
 from spinehil.hil.recorder import read_recording
 
 
@@ -18,22 +18,28 @@ def _spawn(args, log):
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
-@pytest.mark.xfail(strict=False, reason="a recording may miss every message of one process (its peer link to "
-                   "the recorder never formed: seen in clean clones, 2026-12-17); not yet traced")
+def _start(args, log, ready="ready: "):
+    """Spawn a process and wait until it has started up (docs/interfaces.md, start order: each
+    once the one before is ready, the rig last)."""
+    p = _spawn(args, log)
+    wait_ready(p, log, ready, 120.0)
+    return p
+
+
 def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_path):
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    common = ["--key-file", str(key), "--connect", ep]
-    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+    mesh = []                     # as the launcher starts them: in order, every pair linked
+    common = ["--key-file", str(key)]
+    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, *peer_links(mesh),
                   "--protocol", "demo_wrench", "--expect", "rig,controller,recorder", "--deadline-ms", "100"],
                  tmp_path / "supervisor.log")
-    time.sleep(0.3)
-    rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
-    ctrl = _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
+    rec = _start(["-m", "spinehil.hil.recorder", *common, *peer_links(mesh), "--out", str(tmp_path / "rec.mcap")],
+                 tmp_path / "recorder.log", READY["recorder"])
+    ctrl = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh), "--deadline-ms", "100"],
                   tmp_path / "controller.log")
-    rec = _spawn(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
+    rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--mode", "wrench",
+                  "--deadline-ms", "100"], tmp_path / "rig.log")
     procs = [sup, rig, ctrl, rec]
     try:
         _wait_until_running(tmp_path, sup)
@@ -78,29 +84,29 @@ def _state(folder):
         return ""
 
 
-@pytest.mark.xfail(strict=False, reason="a recording may miss every message of one process (the controller's "
-                   "status, the model's wrench: its peer link to the recorder never formed, seen in clean clones "
-                   "and once here, 2026-12-17) although the run ends safe as it should; not yet traced")
+@pytest.mark.xfail(strict=False, reason="the model answers ~300 poses/s over Zenoh on this 2-core machine, not "
+                   "1 kHz (454 wrench messages in the run on 2026-12-17, where the test asks > 500), and a 100 ms "
+                   "stall of the model's answers can end the run before the fault")
 @pytest.mark.parametrize("fault", ["SIGSTOP", pytest.param("SIGKILL", marks=pytest.mark.slow)])   # a kill: the rig test
 def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, fault):
     """Virtual mode over Zenoh: the model process is stopped (it keeps its liveliness token:
     the controller's wrench deadline or the supervisor's heartbeat watch sees it) or killed."""
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--key-file", str(key), "--connect", ep]
-    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+    mesh = []
+    common = ["--key-file", str(key)]
+    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, *peer_links(mesh),
                   "--protocol", "pure_moment_flexext", "--expect", "rig,controller,model,recorder",
                   "--deadline-ms", "100"], tmp_path / "supervisor.log")
-    time.sleep(0.3)
-    procs = {"supervisor": sup,
-             "rig": _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "virtual"], tmp_path / "rig.log"),
-             "controller": _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
-                                  tmp_path / "controller.log"),
-             "model": _spawn(["-m", "spinehil.hil.realtime", "model", *common, "--mode", "virtual"],
-                             tmp_path / "model.log"),
-             "recorder": _spawn(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")],
-                                tmp_path / "recorder.log")}
+    procs = {"supervisor": sup}
+    procs["recorder"] = _start(["-m", "spinehil.hil.recorder", *common, *peer_links(mesh),
+                                "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log", READY["recorder"])
+    procs["model"] = _start(["-m", "spinehil.hil.realtime", "model", *common, *peer_links(mesh), "--mode", "virtual"],
+                            tmp_path / "model.log")
+    procs["controller"] = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh),
+                                  "--deadline-ms", "100"], tmp_path / "controller.log")
+    procs["rig"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--mode", "virtual",
+                           "--deadline-ms", "100"], tmp_path / "rig.log")
     try:
         _wait_until_running(tmp_path, sup)
         time.sleep(1.5)
@@ -138,19 +144,19 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     rec.run_recording_sensors(20.0, tmp_path / "replay.csv")
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--key-file", str(key), "--connect", ep]
-    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--key-file", str(key), "--listen", ep,
+    mesh = []
+    common = ["--key-file", str(key)]
+    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, *peer_links(mesh),
                   "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
                  tmp_path / "supervisor.log")
-    time.sleep(0.3)
-    procs = {"supervisor": sup,
-             "rig": _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log"),
-             "controller": _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
-                                  tmp_path / "controller.log")}
+    procs = {"supervisor": sup}
+    procs["controller"] = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh),
+                                  "--deadline-ms", "100"], tmp_path / "controller.log")
+    procs["rig"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--mode", "wrench",
+                           "--deadline-ms", "100"], tmp_path / "rig.log")
     try:
         _wait_until_running(tmp_path, sup)
-        procs["replay"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--replay",
+        procs["replay"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--replay",
                                   str(tmp_path / "replay.csv"), "--takeover"], tmp_path / "replay.log")
         t0 = time.time()
         while "took over" not in (tmp_path / "replay.log").read_text() and time.time() - t0 < 60:
@@ -181,12 +187,14 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
     router = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep, "--key-file", str(key)], tmp_path / "router.log")
     common = ["--key-file", str(key), "--zenoh-mode", "client", "--connect", ep]
     time.sleep(0.5)
-    sup = _spawn(["-m", "spinehil.hil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
+    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
                   "--expect", "rig,controller,recorder", "--deadline-ms", "100"], tmp_path / "supervisor.log")
-    rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench"], tmp_path / "rig.log")
-    ctrl = _spawn(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
+    rec = _start(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log",
+                 READY["recorder"])
+    ctrl = _start(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                   tmp_path / "controller.log")
-    rec = _spawn(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
+    rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench", "--deadline-ms", "100"],
+                 tmp_path / "rig.log")
     procs = [sup, rig, ctrl, rec, router]
     try:
         _wait_until_running(tmp_path, sup)

@@ -21,7 +21,7 @@ import pytest
 
 from spinehil.core.channels import read_csv
 from spinehil.core.errors import InputError
-from spinehil.hil.messages import PUBLISHERS, Codec, Inbox, keys
+from spinehil.hil.messages import HEARTBEAT_S, PUBLISHERS, Codec, Inbox, keys
 from spinehil.hil.recorder import (ENCODING, QUEUE_SAMPLES, SCHEMA_ENCODING, Heartbeat, Recorder, RecorderSink, export_csv,
                                    export_foxglove, heartbeat_codec, heartbeat_key, layout_schema, read_recording)
 
@@ -389,11 +389,11 @@ def test_recorder_process_over_zenoh(tmp_path, how):
     assert r.skipped == {zk["sensors"]: 1} and r.reasons == {"another run's id": 1}
     assert [m["u"][0] for m in r.messages[zk["valves"]]] == [float(i) for i in range(200)]
     assert r.metadata["spinehil.run"]["rig"] == "zt" and r.metadata["spinehil.run"]["protocol"] == "zenoh test"
-    # the heartbeat: authenticated with the run's key and id, every 2 ms while it ran (at least
+    # the heartbeat: authenticated with the run's key and id, every HEARTBEAT_S while it ran (at least
     # a tenth of that over the test: the machine may be loaded), and in the recording itself
     print(f"{len(got_beats)} heartbeats in {span:.2f} s; lag {r.lag}")
-    assert inbox.rejected == 0 and len(got_beats) >= 0.1 * 0.4 / 2e-3
-    assert all(m.source == "recorder" and m["period"][0] == 2e-3 for m in got_beats)
+    assert inbox.rejected == 0 and len(got_beats) >= 0.1 * 0.4 / HEARTBEAT_S
+    assert all(m.source == "recorder" and m["period"][0] == HEARTBEAT_S for m in got_beats)
     assert [m.kind for m in r.messages[heartbeat_key("zt")]] == ["heartbeat"] * len(r.messages[heartbeat_key("zt")])
     if how == "sigterm":
         assert proc.returncode == 0 and r.metadata["spinehil.end"]["closed"] == "clean"
@@ -619,23 +619,23 @@ def test_heartbeat_is_authenticated_and_periodic():
     inbox = Inbox(Codec(KEY, RUN))            # as the supervisor takes it
     got = []
     now = 100.0
-    while now < 100.02:
+    while now < 100.0 + 10 * HEARTBEAT_S - 1e-9:
         if hb.due(now):
             m = inbox.take(hb.beat(now), "heartbeat")
             assert m is not None, inbox.last_error
             got.append(m)
         now += 1e-4
-    assert len(got) == 10                      # every 2 ms over 20 ms
+    assert len(got) == 10                      # every HEARTBEAT_S over ten of them
     assert [m.seq for m in got] == list(range(10))
     assert all(m.kind == "heartbeat" and m.source == "recorder" and m.run_id == RUN and m.authenticated
-               and m["period"][0] == 2e-3 for m in got)
-    assert np.allclose(np.diff([m.t_sample for m in got]), 2e-3, atol=1.1e-4)
+               and m["period"][0] == HEARTBEAT_S for m in got)
+    assert np.allclose(np.diff([m.t_sample for m in got]), HEARTBEAT_S, atol=1.1e-4)
     # another run's supervisor, or one without the key, rejects it
     for codec in (Codec(KEY, OTHER_RUN), Codec(b"other key", RUN)):
         assert Inbox(codec).take(hb.beat(now), "heartbeat") is None
     # after a stall the beats go on from now, without a burst of late ones
     hb.beat(now + 1.0)
-    assert not hb.due(now + 1.0) and hb.due(now + 1.0 + 2e-3)
+    assert not hb.due(now + 1.0) and hb.due(now + 1.0 + HEARTBEAT_S)
     with pytest.raises(InputError, match="source recorder"):
         Heartbeat(Codec(KEY, RUN, "rig"))
     assert heartbeat_codec(None, None).key == b"" and heartbeat_codec(None, None).run_id == bytes(8)

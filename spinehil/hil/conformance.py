@@ -59,15 +59,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spinehil.core.errors import InputError
-from spinehil.hil.messages import (FLAG_SAFE, FLAG_TAKEOVER, HEADER, LAYOUTS, MAGIC, MODES, SOURCE_NAME,
+from spinehil.hil.messages import (FLAG_SAFE, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, MODES, SOURCE_NAME,
                                    STATES, TAG_LEN, TYPE_OF, VERSION, Codec, Inbox, body_size, keys, new_run_id)
 
 TARGETS = ("rig", "model", "controller")
 FAULTS = ("safe-flag", "sensors-stop")
 PERIOD_S = 1e-3             # [s] the 1 kHz streams (sensors, valves, pose, wrench, status)
 STATE_PERIOD_S = 2e-3       # [s] the supervisor's state, 500 Hz
-HEARTBEAT_S = 2e-3          # [s] every process's heartbeat, 500 Hz
-HEARTBEAT_BAND_S = (1e-3, 4e-3)   # [s] median heartbeat period accepted (500 Hz within a factor 2)
+HEARTBEAT_BAND_S = (0.5 * HEARTBEAT_S, 2.0 * HEARTBEAT_S)   # [s] median heartbeat period accepted (50 Hz within a factor 2)
 RATE_TOLERANCE = 0.10       # median period of a 1 kHz stream: 1 ms +- 10 %
 MARGIN_S = 0.005            # [s] a hold or fault within the deadline + this
 FORCE_HOLD_N = 5.0          # [N] the legs' forces in the rig's hold: within this of their value at the stop
@@ -308,7 +307,7 @@ def rate_check(seen: list[Seen], name: str, period: float = PERIOD_S, tol: float
 
 
 def heartbeat_checks(seen: list[Seen], name: str, t0: float) -> list[Result]:
-    """The process's heartbeat (``spinehil/<rig>/heartbeat/<name>``): valid, about 500 Hz."""
+    """The process's heartbeat (``spinehil/<rig>/heartbeat/<name>``): valid, about every HEARTBEAT_S (50 Hz)."""
     out = stream_checks(seen, f"{name} heartbeat", split=False, need=10)
     good = [s for s in _in(seen, t0) if s.ok]
     med = median_period(good)

@@ -45,11 +45,42 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def peer_links(mesh: list[str]) -> list[str]:
+    """The ``--listen``/``--connect`` arguments of the next process of a peer mesh on loopback:
+    its own free endpoint, and a link to each endpoint in ``mesh`` (the processes started
+    before it), which it joins. Left to zenoh's gossip, a link sometimes never formed and a
+    process's stream reached nobody (docs/interfaces.md, Start-up)."""
+    while True:
+        own = f"tcp/127.0.0.1:{free_port()}"
+        if own not in mesh:
+            break
+    args = ["--listen", own, *[a for e in mesh for a in ("--connect", e)]]
+    mesh.append(own)
+    return args
+
+
 def _spawn(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
     f = open(log, "w")
     return subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"},
                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
+
+
+# the line a process prints once it has started up and its loop (or recording) begins
+READY = {"supervisor": "ready: ", "recorder": "recording "}
+
+
+def wait_ready(proc: subprocess.Popen, log: Path, marker: str, timeout_s: float) -> None:
+    """Wait until ``proc``'s log shows ``marker`` (:data:`READY`), the process exits or
+    ``timeout_s`` passes (the run's watch then tells what happened)."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end and proc.poll() is None:
+        try:
+            if marker in log.read_text(errors="replace"):
+                return
+        except FileNotFoundError:
+            pass
+        time.sleep(0.02)
 
 
 def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: str = "sim",
@@ -98,14 +129,18 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     key_file = out / "run.key"
     key = new_key_file(key_file)
     run_id = new_run_id()
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    common = ["--rig", rig, "--key-file", str(key_file), "--run-id", run_id.hex(), "--connect", ep]
+    mesh: list[str] = []          # peer mode: every pair of processes linked (peer_links)
+    sup_links = peer_links(mesh)
+    ep = mesh[0]                  # the supervisor's (the router's in client mode)
+    common = ["--rig", rig, "--key-file", str(key_file), "--run-id", run_id.hex()]
     timing = ["--deadline-ms", str(deadline_ms)]
     if router:
         common += ["--zenoh-mode", "client"]
     nodes = [r for r in roles(mode) if r != "supervisor"]        # rig, controller[, model]
-    names = nodes[:2] + ["recorder"] + nodes[2:]
+    # started one after the other, each once the one before is ready (READY): a process's
+    # start-up (imports, compiled kernels, warm-up: 1-3 s of CPU) starves the 1 kHz loops
+    # already running on a 2-core machine, and the rig, last, starts the loop
+    names = ["recorder"] + nodes[::-1]
     rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.time()
@@ -115,7 +150,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         time.sleep(0.3)
     procs["supervisor"] = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
                                   "--run-id", run_id.hex(),
-                                  *(["--zenoh-mode", "client", "--connect", ep] if router else ["--listen", ep]),
+                                  *(["--zenoh-mode", "client", "--connect", ep] if router else sup_links),
                                   "--protocol", protocol_name, "--mode", mode,
                                   "--expect", ",".join(process_name(n) for n in nodes),
                                   "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
@@ -123,7 +158,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                                   *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
                                     if rt_priority and "supervisor" in RT_PRIORITY else [])],
                                  out / "supervisor.log")
-    time.sleep(0.3)
+    wait_ready(procs["supervisor"], out / "supervisor.log", READY["supervisor"], timeout_s)
     for n in names:
         if n == "recorder":
             args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
@@ -139,7 +174,10 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         else:
             args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
                     *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
+        args += ["--connect", ep] if router else peer_links(mesh)
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
+        if n != names[-1]:
+            wait_ready(procs[n], out / f"{n}.log", READY.get(n, READY["supervisor"]), timeout_s)
     live = None
     if live_port is not None:      # the Foxglove live view: reads the recording; outside procs, the run does not wait for it
         from spinehil.hil.foxglove_view import LIVE_NICE

@@ -51,6 +51,10 @@ NO_RUN = bytes(RUN_ID_LEN)
 FLAG_SAFE = 1
 FLAG_TAKEOVER = 2
 SEQ_MAX = 0xFFFFFFFF
+# [s] every process's heartbeat period (docs/interfaces.md): the supervisor's 1 s backstop hears
+# 50 of them; each message costs its sender and every receiver about 0.1 ms of CPU in zenoh on a
+# 2-core machine, so a faster beat only takes the CPU the 1 kHz loops need (docs/hil.md, Stalls)
+HEARTBEAT_S = 0.02
 SCHEMA_FILE = Path(__file__).resolve().parent / "schema.json"
 
 # type id -> (name, list of (field, count, unit)) ; every field is f64
@@ -83,6 +87,28 @@ EVENT_CODES = {1: "e-stop", 2: "deadline missed", 3: "process dead", 4: "limit",
 
 def body_size(tid: int) -> int:
     return 8 * sum(n for _, n, _ in LAYOUTS[tid][1])
+
+
+def _field_offsets(tid: int) -> tuple[list[tuple[str, int, int]], int, object]:
+    """(each field's (name, count, index of its first value), the number of values, the body's
+    unpacker) of layout ``tid``: what the codec reads per message, computed once."""
+    out, i = [], 0
+    for name, n, _ in LAYOUTS[tid][1]:
+        out.append((name, n, i))
+        i += n
+    return out, i, struct.Struct(f"<{i}d").unpack_from
+
+
+_FIELDS = {tid: _field_offsets(tid) for tid in LAYOUTS}
+_SIZE = {tid: HEADER.size + body_size(tid) + TAG_LEN for tid in LAYOUTS}
+
+
+def _hmac_pads(key: bytes) -> tuple:
+    """SHA-256 states after the inner and outer pads of ``key`` (RFC 2104; a key longer than the
+    64-byte block is hashed first)."""
+    k = hashlib.sha256(key).digest() if len(key) > 64 else key
+    k = k.ljust(64, b"\0")
+    return hashlib.sha256(bytes(b ^ 0x36 for b in k)), hashlib.sha256(bytes(b ^ 0x5C for b in k))
 
 
 def new_run_id() -> bytes:
@@ -130,15 +156,21 @@ class Codec:
         if source not in SOURCES:
             raise InputError(f"source {source!r}: expected one of {', '.join(SOURCES)}")
         self.key, self.run_id, self.source = key, bytes(run_id), source
+        self._pads = _hmac_pads(key) if key else None
 
     def for_source(self, source: str) -> "Codec":
         """The same key and run id, publishing as ``source``."""
         return Codec(self.key, self.run_id, source)
 
     def _tag(self, data: bytes) -> bytes:
-        if not self.key:
+        """HMAC-SHA256(key, data), its first TAG_LEN bytes (RFC 2104, the key's pads hashed once
+        per codec: a third of ``hmac.new``'s cost on every message)."""
+        if self._pads is None:
             return b"\0" * TAG_LEN
-        return hmac.new(self.key, data, hashlib.sha256).digest()[:TAG_LEN]
+        inner, outer = self._pads[0].copy(), self._pads[1].copy()
+        inner.update(data)
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_LEN]
 
     def encode(self, kind: str, seq: int, t_sample: float, values: dict, flags: int = 0,
                t_send_ns: int | None = None) -> bytes:
@@ -146,13 +178,16 @@ class Codec:
         tid = TYPE_OF[kind]
         if not 0 <= seq <= SEQ_MAX:
             raise InputError(f"{kind}: seq {seq} outside 0..{SEQ_MAX} (a stream never wraps within a run)")
-        parts = []
-        for name, n, _ in LAYOUTS[tid][1]:
-            v = np.asarray(values[name], dtype="<f8").ravel()
-            if v.size != n:
+        fields, n_values, _ = _FIELDS[tid]
+        body = np.empty(n_values)
+        for name, n, i in fields:
+            v = values[name]
+            if type(v) is not np.ndarray or v.dtype != np.float64 or v.ndim != 1:
+                v = np.asarray(v, dtype=np.float64).reshape(-1)
+            if v.shape[0] != n:
                 raise InputError(f"{kind}.{name}: expected {n} numbers, got {v.size}")
-            parts.append(v)
-        body = np.concatenate(parts).tobytes()
+            body[i:i + n] = v
+        body = body.astype("<f8", copy=False).tobytes()
         head = HEADER.pack(MAGIC, VERSION, tid, SOURCES[self.source], self.run_id, seq, flags, float(t_sample),
                            time.time_ns() if t_send_ns is None else t_send_ns, len(body))
         return head + body + self._tag(head + body)
@@ -181,9 +216,10 @@ class Codec:
                              f"({', '.join(PUBLISHERS[kind])} does)")
         if data[5:8] != b"\0\0\0" or data[44:48] != b"\0\0\0\0" or flags & ~(FLAG_SAFE | FLAG_TAKEOVER):
             raise InputError(f"{kind}: reserved header bytes or flag bits not zero")
-        if blen != body_size(tid) or len(data) != HEADER.size + blen + TAG_LEN:
+        size = _SIZE[tid]
+        if blen != size - HEADER.size - TAG_LEN or len(data) != size:
             raise InputError(f"{kind}: body length {blen} / total {len(data)} bytes, "
-                             f"expected {body_size(tid)} / {HEADER.size + body_size(tid) + TAG_LEN}")
+                             f"expected {size - HEADER.size - TAG_LEN} / {size}")
         authenticated = bool(self.key) and verify
         if verify:
             if run_id != self.run_id:
@@ -192,13 +228,15 @@ class Codec:
             end = HEADER.size + blen
             if self.key and not hmac.compare_digest(self._tag(data[:end]), data[end:]):
                 raise InputError(f"{kind}: bad run token (not a process of this run)")
-        vals = np.frombuffer(data, "<f8", blen // 8, HEADER.size).copy()
-        if not np.isfinite(vals).all() or not math.isfinite(t_s):
-            raise InputError(f"{kind}: non-finite value in seq {seq}")
-        fields, i = {}, 0
-        for name, n, _ in LAYOUTS[tid][1]:
-            fields[name] = vals[i:i + n]
-            i += n
+        fields_of, n_values, unpack = _FIELDS[tid]
+        # finite: a sum of Python floats is nan or inf if a value is; only then (or on an
+        # overflow of finite values) the exact test
+        if not math.isfinite(sum(unpack(data, HEADER.size))) or not math.isfinite(t_s):
+            vals = np.frombuffer(data, "<f8", n_values, HEADER.size)
+            if not np.isfinite(vals).all() or not math.isfinite(t_s):
+                raise InputError(f"{kind}: non-finite value in seq {seq}")
+        vals = np.frombuffer(data, "<f8", n_values, HEADER.size).astype(np.float64)
+        fields = {name: vals[i:i + n] for name, n, i in fields_of}
         return Message(kind, seq, t_s, t_ns, flags, fields, source, run_id, authenticated)
 
 
@@ -279,7 +317,7 @@ def plausible(data: bytes, kind: str, run_id: bytes) -> bool:
     """A cheap first look (no tag check): the size, magic, version, type and run id of a message
     of stream ``kind`` of run ``run_id``; a runner drops what fails before it wakes a node."""
     tid = TYPE_OF[kind]
-    return (len(data) == HEADER.size + body_size(tid) + TAG_LEN and data[:2] == MAGIC and data[2] == VERSION
+    return (len(data) == _SIZE[tid] and data[:2] == MAGIC and data[2] == VERSION
             and data[3] == tid and data[8:16] == run_id)
 
 

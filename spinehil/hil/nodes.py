@@ -397,6 +397,8 @@ class ControllerNode:
     """
 
     period = 1e-3
+    watchdog_tick = True             # its tick only catches deadlines when sensors stop: every
+                                     # sample's control step checks them (realtime.Loop.run)
     inputs = ("sensors", "wrench", "state")   # streams it consumes (on_<stream>) and produces
     outputs = ("pose", "valves", "status")
     wake = ("sensors",)              # controlled at once; the target waits for the next sample

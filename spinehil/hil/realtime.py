@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from spinehil.hil.messages import FLAG_TAKEOVER, Codec, keys, new_run_id, parse_run_id
+from spinehil.hil.messages import FLAG_TAKEOVER, HEARTBEAT_S, Codec, keys, new_run_id, parse_run_id
 from spinehil.hil.transport import DEFAULT_PORT, read_key, route, session
 
 if TYPE_CHECKING:                 # the nodes load lazily: a router process runs none
@@ -46,7 +46,8 @@ if TYPE_CHECKING:                 # the nodes load lazily: a router process runs
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
 TAKEOVER_LEAD_S = 0.005   # [s] a taking-over rig's clock ahead of the live one (clock jump limit: 0.5 s)
 QUEUE = 4096        # payloads a stream may queue between two polls (beyond: dropped, counted)
-HEARTBEAT_S = 0.002  # [s] every process's heartbeat period
+IDLE_PERIOD_S = HEARTBEAT_S / 4   # [s] the loop of a node without a tick (the model): its heartbeat and
+                                  # slow streams; its wake streams answer at once
 
 
 class Loop:
@@ -108,6 +109,8 @@ class Loop:
         self.stop = False
         self.overruns = 0
         self.ticks = 0
+        self.wakes = 0                 # wake messages that stood in for a watchdog tick
+        self.wake = set(wake)
         self.superseded = 0
         self.max_gap = 0.0
         self.t_prev = None
@@ -134,10 +137,12 @@ class Loop:
                                                flags=self.heart_flags))
         self.heart_seq += 1
 
-    def poll(self) -> None:
+    def poll(self) -> bool:
         """Drain every queue; hand the node the newest valid message of each stream (a node
-        that fell behind catches up instead of working off a backlog)."""
+        that fell behind catches up instead of working off a backlog). True if a valid message
+        of a wake stream was handled."""
         self.event.clear()
+        woke = False
         for st, box in self.boxes.items():
             if not box:
                 continue
@@ -147,18 +152,27 @@ class Loop:
             if self.inbox is None:
                 self.superseded += len(batch) - 1
                 self.publish(self.handlers[st](batch[-1], self.now()))
+                woke = woke or st in self.wake
                 continue
             chosen, older = self.inbox.newest(batch, st)
             self.superseded += older
             if chosen is not None:
                 self.publish(self.handlers[st](chosen, self.now()))
+                woke = woke or st in self.wake
+        return woke
 
     def counts(self) -> dict:
         """What came in: dropped by the first look or a full queue, per stream."""
         return {"garbage": {k: v for k, v in self.garbage.items() if v},
                 "dropped": {k: v for k, v in self.dropped.items() if v}}
 
-    def run(self, tick, period: float, duration: float | None = None, on_tick=None) -> None:
+    def run(self, tick, period: float, duration: float | None = None, on_tick=None,
+            watchdog: bool = False) -> None:
+        """Tick every ``period`` [s] until stopped or ``duration`` [s]; between ticks, wait for a
+        wake stream (handled at once). ``watchdog``: the tick watches for the wake streams
+        stopping (the node does its checks on every wake message itself: the controller), so a
+        wake pushes it one period on and it runs only when none came for a period: one wake-up
+        a sample instead of two, each costing ~0.05 ms of CPU on a 2-core machine."""
         # no cyclic garbage collection during the run: a full collection stalls a
         # 1 kHz loop for tens of ms; the loop's garbage is freed by reference counting
         gc.collect()
@@ -166,13 +180,15 @@ class Loop:
         gc.disable()
         nxt = self.now()
         while not self.stop:
-            self.poll()
+            woke = self.poll()
             t = self.now()
             self.heartbeat(t)
-            if t >= nxt:
-                if self.t_prev is not None:
-                    self.max_gap = max(self.max_gap, t - self.t_prev)
-                self.t_prev = t
+            if woke and watchdog:
+                self._ran(t)
+                self.wakes += 1
+                nxt = t + period
+            elif t >= nxt:
+                self._ran(t)
                 self.publish(tick(t))
                 self.ticks += 1
                 nxt += period
@@ -181,12 +197,17 @@ class Loop:
                     nxt = self.now()
                 if on_tick is not None:
                     on_tick(t)
-                if duration is not None and t >= duration:
-                    break
-            else:
-                rest = nxt - self.now()
-                if rest > SPIN_S:
-                    self.event.wait(rest - SPIN_S)     # a message wakes the loop at once
+            if duration is not None and t >= duration:
+                break
+            rest = nxt - self.now()
+            if rest > SPIN_S:
+                self.event.wait(rest - SPIN_S)     # a message wakes the loop at once
+
+    def _ran(self, t: float) -> None:
+        """The loop did its work at ``t``: the longest gap between two such times."""
+        if self.t_prev is not None:
+            self.max_gap = max(self.max_gap, t - self.t_prev)
+        self.t_prev = t
 
 
 def _stop_on_signals(loop: Loop) -> None:
@@ -439,6 +460,7 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
     elif a.node == "model":
         _warm_up_model(part.make())
     loop = Loop(sess, a.rig, part, run_id, takeover=a.takeover)
+    print(f"ready: {part.name} started up, its loop begins", flush=True)    # the launcher waits for it
     if a.node == "supervisor":
         node.arm()
         started = {"done": False, "all_alive": None}
@@ -490,8 +512,9 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
         loop.watch = sess.liveliness().declare_subscriber(f"{loop.k['alive']}/controller", on_token)
     rt = _go_realtime(a)
     tick = getattr(node, "tick", None) or (lambda t: [])
-    loop.run(tick, part.period or 1e-3, a.duration)
-    report = {"node": a.node, "ticks": loop.ticks, "overruns": loop.overruns, "superseded": loop.superseded,
+    loop.run(tick, part.period or IDLE_PERIOD_S, a.duration, watchdog=getattr(node, "watchdog_tick", False))
+    report = {"node": a.node, "ticks": loop.ticks, "wakes": loop.wakes, "overruns": loop.overruns,
+              "superseded": loop.superseded,
               "max_tick_gap_ms": round(loop.max_gap * 1e3, 2),
               "accepted": node.inbox.accepted, "rejected": node.inbox.rejected,
               "reasons": node.inbox.reasons, **loop.counts(), "rt_priority": rt}

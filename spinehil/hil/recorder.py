@@ -65,9 +65,13 @@ import numpy as np
 from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_text
-from spinehil.hil.messages import (FLAG_TAKEOVER, HEADER, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
+from spinehil.hil.messages import (FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
                                    Codec, Message, body_size, keys, layout, parse_run_id, schema)
 from spinehil.hil.transport import DEFAULT_PORT, read_key, session
+
+# [s] the recorder's sleep between drains: its ring holds ~1.2 s of the streams, and each wake-up
+# of a niced process costs the 1 kHz loops CPU on a 2-core machine (docs/hil.md, Stalls)
+POLL_S = 0.005
 
 ENCODING = "spinehil-v1"                  # MCAP message encoding: spinehil.hil.messages, version 1
 SCHEMA_ENCODING = "spinehil-layout-json"  # MCAP schema encoding: JSON description of a layout
@@ -75,7 +79,6 @@ PROFILE = "spinehil"
 FLUSH_INTERVAL_S = 0.05                   # wall time between flushes (issue: <= 100 ms)
 QUEUE_SAMPLES = 8192                      # the process's queue bound: ~1.2 s of a run's ~7 k messages/s
 LAG_RECORD_PERIOD_S = 1.0                 # a spinehil.recorder_lag metadata record this often (wall time)
-HEARTBEAT_PERIOD_S = 0.002                # the recorder's heartbeat (docs/recording.md, Heartbeat)
 UNKNOWN_RUN = "unknown"                   # metadata run_id of a recorder started without --run-id
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")
@@ -243,7 +246,7 @@ class Heartbeat:
     stalls. ``t_sample``: seconds since the heartbeat started (the recorder's own clock);
     ``seq`` from 0, +1 per beat."""
 
-    def __init__(self, codec: Codec, period: float = HEARTBEAT_PERIOD_S, now: float | None = None):
+    def __init__(self, codec: Codec, period: float = HEARTBEAT_S, now: float | None = None):
         if codec.source != "recorder":
             raise InputError(f"the recorder's heartbeat is published as source recorder, not {codec.source}")
         if not period > 0:
@@ -1080,7 +1083,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
            listen: list[str] | None = None, metadata: dict | None = None,
            flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False, stop=None,
            queue: int = QUEUE_SAMPLES, zenoh_mode: str = "peer", run_id: bytes | None = None,
-           heartbeat_period: float = HEARTBEAT_PERIOD_S) -> Path:
+           heartbeat_period: float = HEARTBEAT_S) -> Path:
     """Subscribe to ``spinehil/<rig>/**`` and record until ``stop()`` is true (or SIGTERM/SIGINT
     when run as the process); publish the recorder's heartbeat (:class:`Heartbeat`) on
     :func:`heartbeat_key` meanwhile.
@@ -1137,7 +1140,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
                 rec.flush_if_due()
                 now = time.monotonic()
                 beat(now)
-                time.sleep(min(1e-3, max(0.0, heart.next - now)))
+                time.sleep(min(POLL_S, max(0.0, heart.next - now)))
         finally:
             drain(float("inf"))
             rec.close()
