@@ -64,3 +64,20 @@ def test_dynamic_relaxation_reaches_the_newton_pose(segment):
     eq = solve_equilibrium(segment, load)
     rest = relax(segment, load, np.zeros(6), dt_s=1e-4)
     assert rest.q == pytest.approx(eq.q, abs=1e-6)
+
+
+def test_a_stall_on_the_contacts_precision_floor_is_an_equilibrium():
+    """A sampled specimen whose facets just touch under 10 N of shear: coal finds them apart at
+    the pose Newton aims for and touching 0.3 um either side, so Newton cycles at ~1e-3 N and
+    cannot meet 1e-10 of the forces; below statics.STALL_FLOOR_N its best iterate is the
+    equilibrium (docs/vertebra_model.md), instead of a SolverError after 52 load steps."""
+    from spinehil.population import load_spread, sample_factors, specimen_params
+    from vertebra_model.statics import STALL_FLOOR_N, _scaled
+    spread = load_spread()
+    seg = Segment(specimen_params(spread, sample_factors(spread, 40, seed=0)[37]))
+    q0 = np.array([-2.0710573536171343e-4, 0.0, -1.1986893770690418e-4, 0.0, -9.49444904358674e-3, 0.0])
+    load = seg.load(np.array([-10.0, 0.0, -49.0]), np.zeros(3))
+    eq = solve_equilibrium(seg, load, q0)
+    r = seg.static_residual(eq.q, load.row)[0]
+    assert float(np.linalg.norm(_scaled(r))) < STALL_FLOOR_N
+    assert eq.residual > 1e-10                       # the tight test was not met: the floor decided

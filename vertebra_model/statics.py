@@ -106,6 +106,12 @@ class NewtonResult(NamedTuple):
 # step is halved down to 1/64 of the Newton step, then taken whatever it gives.
 ARMIJO = 1e-4
 MIN_STEP = 1.0 / 64
+# [N] (moments over L_CHAR) a stalled iteration whose residual is below this has converged: coal
+# resolves a contact's depth to ~1e-10 m, so a just-touching facet's force is uncertain by about
+# a millinewton (a sampled specimen's facets carried 3.4e-4 N each 0.3 um either side of a pose
+# where coal found them apart, and Newton cycled between the two; docs/vertebra_model.md).
+# Tried only where the tight test (tol x the force scale) cannot be met.
+STALL_FLOOR_N = 5e-3
 
 
 def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, float, Any]],
@@ -121,13 +127,15 @@ def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
     scale. ``range_check(q)``: None if the trial iterate q may be evaluated,
     else why not (a trial outside is halved; below 1/64 of the step the run
     fails with that reason); it may also raise. Stops on a singular K or
-    after ``max_iter`` steps (not converged).
+    after ``max_iter`` steps (not converged), unless the best iterate's norm is below
+    :data:`STALL_FLOOR_N`: then that iterate is the converged one.
     """
     q = np.asarray(q0, dtype=float).copy()
     r, K, scale, extra = residual(q)
     s = _scaled(r)
     merit = float(s @ s)
     converged, it = False, 0
+    best = (merit, q, r, scale, extra)
     for it in range(max_iter + 1):
         if math.sqrt(merit) < tol * max(scale, 1e-12):
             converged = True
@@ -153,6 +161,11 @@ def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
                 break
             alpha *= 0.5
         q, r, K, scale, merit, extra = q_try, r_t, K_t, scale_t, merit_t, extra_t
+        if merit < best[0]:
+            best = (merit, q, r, scale, extra)
+    if not converged and math.sqrt(best[0]) < STALL_FLOOR_N:
+        merit, q, r, scale, extra = best       # stalled on the contacts' precision floor
+        converged = True
     return NewtonResult(q, it, converged, r, math.sqrt(merit) / max(scale, 1e-12), extra, None)
 
 
