@@ -639,3 +639,38 @@ def test_coupling_damper_damps_each_mode_at_its_own_stiffness():
     u = np.array([0.0, 1.0, 0.0])
     assert u @ D @ u == pytest.approx(2 * 0.3 * np.sqrt(k_s * 0.03), rel=1e-9)
     assert np.allclose(coupling_damper(np.zeros((3, 3)), K_c, m, 0.3), 0.0)
+
+
+def test_a_valve_input_delay_found_previews_the_wrench_mode_target():
+    """A calibration holding the valves' input delay (what spinehil residual found, through
+    --models DIR): in wrench mode the controller aims its pressures at the protocol's load that
+    far ahead, as bench control does; without the delay, no preview."""
+    from dataclasses import replace
+    from platform_ctrl.calibration import Calibration
+    proto = load_protocol("demo_wrench")
+    cal = replace(Calibration.from_channels({}, 6), input_delay=np.full(6, 0.015))
+
+    def leads(mode, calibration, seconds):
+        ls = Lockstep(build(mode, proto, calibration=calibration))
+        node, got = ls.ctrl, []
+        step = node.ctrl.step
+
+        def spy(t, meas, F_T, F_T_lead=None):
+            if F_T_lead is not None:
+                # protocol time now: the run started at 0 (the supervisor's own t_protocol moves
+                # every 2 ms, its state's period)
+                want = node.pfc.leg_targets(proto.target(ls.now + 0.015) + node.weight_wrench())
+                got.append(float(np.abs(F_T_lead - want).max()))
+                got.append(float(np.abs(F_T_lead - F_T).max()))
+            return step(t, meas, F_T, F_T_lead)
+        node.ctrl.step = spy
+        ls.sup.arm()
+        ls.sup.start(0.0)
+        ls.run(seconds)
+        assert ls.ctrl.guard.reason is None, ls.ctrl.guard.reason
+        return got
+
+    got = leads("wrench", cal, 3.0)
+    assert got and max(got[0::2]) < 1e-6          # the target 15 ms ahead, exactly
+    assert max(got[1::2]) > 0.05                   # on the ramp it is not the target now
+    assert leads("wrench", None, 0.5) == []

@@ -187,6 +187,35 @@ def test_report_effects_go_where_they_act(tmp_path):
     assert aug["p3"]["input"] == [("dead_band", (5.0, 0.2))]
 
 
+def test_identified_parameters_found_changed_go_into_the_models_the_controller_loads(tmp_path):
+    """An actuator's fill rate k2 and force polynomial found scaled are written into its
+    identified model (not only a table the analysis reads): the folder loads as the models
+    the controllers drive the rig with (--models DIR), the other actuators unchanged, the
+    effects' tables kept."""
+    from platform_ctrl import IDENTIFIED_DIR
+    from platform_ctrl.actuator_model import load_identified
+    effects = [
+        {"terms": [{"name": "actuator_parameter", "level": "element", "kind": "actuator",
+                    "target": "actuator 2 k2", "parameters": {"factor": 0.65}}]},
+        {"terms": [{"name": "actuator_parameter", "level": "element", "kind": "actuator",
+                    "target": "actuator 2 force polynomial", "parameters": {"factor": 1.05}}]},
+        {"terms": [{"name": "actuator_parameter", "level": "element", "kind": "actuator",     # not written
+                    "target": "actuator 2 stroke zero", "parameters": {"offset [m]": 1e-3}}]},
+        {"terms": [{"name": "dead_band", "level": "input", "kind": "input", "target": "valve 2",
+                    "parameters": {"centre [V]": 5.0, "width [V]": 0.2}}]},
+    ]
+    base = [str(IDENTIFIED_DIR / f"actuator_{i}.toml") for i in range(1, 7)]
+    augmented.act_on([], "actuator", tmp_path, base, "test", report_effects=effects)
+    new, old = load_identified(tmp_path), load_identified(IDENTIFIED_DIR)
+    assert np.allclose(new[1].k[1], 0.65 * old[1].k[1]) and np.allclose(new[1].k[0], old[1].k[0])
+    assert np.allclose(new[1].force.coefficients, 1.05 * np.asarray(old[1].force.coefficients))
+    assert new[1].force(0.0, 3e5) == pytest.approx(1.05 * old[1].force(0.0, 3e5))
+    for i in (0, 2, 3, 4, 5):
+        assert np.array_equal(new[i].k, old[i].k) and np.array_equal(new[i].force.coefficients, old[i].force.coefficients)
+    assert augmented.load_augmentation(tmp_path / "actuator_2.toml")["p2"]["input"] == [("dead_band", (5.0, 0.2))]
+    assert "k2 x0.65" in (tmp_path / "actuator_2.toml").read_text()
+
+
 @pytest.mark.slow  # about 10 min: spinehil bench close-loop --short
 def test_close_loop_lowers_the_true_tracking_error(tmp_path):
     """On the rig with miscalibrated load cells, the models and calibration the residual

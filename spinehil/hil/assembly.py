@@ -185,7 +185,7 @@ def _controller(g, codec: Codec, protocol, controller: str, effects, models, dea
     limits = getattr(protocol, "limits", None)
     deadlines = {"sensors": deadline_s, "wrench": deadline_s, "state": deadline_s}
     return lambda: ControllerNode(g, models, codec, controller, limits=limits, deadlines=deadlines,
-                                  expect_noise=effects.sensors, calibration=calibration)
+                                  expect_noise=effects.sensors, calibration=calibration, protocol=protocol)
 
 
 def tissue_params(protocol):

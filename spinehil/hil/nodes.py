@@ -405,11 +405,19 @@ class ControllerNode:
 
     def __init__(self, geometry, models, codec: Codec, controller: str = "improved",
                  limits: dict | None = None, deadlines: dict | None = None, expect_noise: bool = True,
-                 wrench_box: np.ndarray | None = None, calibration=None):
+                 wrench_box: np.ndarray | None = None, calibration=None, protocol=None):
         self.g, self.codec = geometry, codec.for_source("controller")
         # the sensor calibration (platform_ctrl.calibration): its inverse applied to every sample
         self.correct = calibration.corrector() if calibration is not None else None
         self.valve = calibration.valve_command if calibration is not None else None
+        # wrench mode: the protocol's load previewed by the valve inputs' delay the calibration
+        # holds (a delay found by spinehil residual), as bench control does; the supervisor's
+        # state gives the protocol time. In virtual and implant modes the target is the model's
+        # answer, not known ahead: no preview.
+        self.preview = (protocol if calibration is not None and calibration.lead_s > 0 and controller == "improved"
+                        else None)
+        self.lead_s = calibration.lead_s if self.preview is not None else 0.0
+        self.t_protocol, self.t_state_rx = 0.0, None
         self.guard = Guard(models, Limits(), expect_noise=expect_noise)
         ctrl = ImprovedController(models) if controller == "improved" else ThesisController(models, dt=1e-3)
         self.pfc = PlatformForceControl(geometry, ctrl, self.guard)
@@ -525,6 +533,7 @@ class ControllerNode:
         self.state = STATES[int(msg["state"][0])]
         self.mode = MODES[int(msg["mode"][0])]
         self.protocol_load = msg["load"].copy()
+        self.t_protocol, self.t_state_rx = float(msg["t_protocol"][0]), now
         if self.state == "safe" and self.guard.reason is None:
             self._trip(now, "supervisor ordered the safe state")
         return []
@@ -600,7 +609,13 @@ class ControllerNode:
             self.target_good = w.copy()
         w_weight = self.weight_wrench()
         Q_T = self.pfc.leg_targets(w + w_weight)
-        u_raw = self.ctrl.step(now, self.meas, Q_T) if self.guard.reason is None else None
+        Q_lead = None
+        if self.preview is not None and self.mode == "wrench" and self.state == "running":
+            t_ahead = self.t_protocol + (now - self.t_state_rx) + self.lead_s
+            Q_lead = self.pfc.leg_targets(self.preview.target(min(t_ahead, self.preview.duration)) + w_weight)
+        u_raw = None
+        if self.guard.reason is None:
+            u_raw = self.ctrl.step(now, self.meas, Q_T) if Q_lead is None else self.ctrl.step(now, self.meas, Q_T, Q_lead)
         if u_raw is not None and self.valve is not None:
             u_raw = self.valve(u_raw)                 # a valve dead band found: its inverse
         if self.fresh or self.guard.reason is not None:

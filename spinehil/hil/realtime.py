@@ -11,7 +11,9 @@ model's poses); the others wait in zenoh ring buffers until the next wake or tic
 the node has started. Transport (:mod:`spinehil.hil.transport`): peer mode, by
 default the supervisor listens on tcp/127.0.0.1:7447 and every other process
 connects to it; multicast scouting is off (a lab sets ``--connect``/``--listen``
-endpoints or a router, docs/interfaces.md). Each process declares a liveliness
+endpoints or a router, docs/interfaces.md; ``spinehil run`` links every pair of processes
+itself and starts them one after the other, each once the one before prints ``ready:``).
+Each process declares a liveliness
 token ``spinehil/<rig>/alive/<name>`` (the part's name: rig, controller,
 supervisor, model, recorder); the supervisor watches them (a dead process) and
 every consumer checks its streams' deadlines (a stalled one).

@@ -355,6 +355,44 @@ def _vertebra_change(name: str, target: str, ps: dict) -> dict[str, tuple[str, f
     return {}
 
 
+def actuator_changes(report_effects: list[dict]) -> dict[int, dict[str, float]]:
+    """The identified parameters found changed, per actuator: {index: {parameter: factor}} for
+    the rates k2 and l2, V0, dV/ds (:data:`spinehil.residual.space.ACTUATOR_PARAMS`) and the
+    force polynomial's scale (eq. 4.28). Its zero shifts in stroke or pressure are not written
+    (they stay in the report)."""
+    from spinehil.residual.space import ACTUATOR_PARAMS
+    out: dict[int, dict[str, float]] = {}
+    for e in report_effects:
+        for tm in e.get("terms", []):
+            parts = str(tm.get("target", "")).split(" ", 2)        # "actuator", i, what
+            f = tm.get("parameters", {}).get("factor")
+            if (tm.get("name") == "actuator_parameter" and len(parts) == 3 and parts[1].isdigit()
+                    and f is not None and (parts[2] in ACTUATOR_PARAMS or parts[2] == "force polynomial")):
+                d = out.setdefault(int(parts[1]), {})
+                d[parts[2]] = d.get(parts[2], 1.0) * float(f)
+    return out
+
+
+def write_actuator_changes(path: Path, changes: dict[str, float]) -> None:
+    """Rewrite the identified model in ``path`` with its parameters changed (``changes``:
+    :func:`actuator_changes`' entry), its ``[[augment]]`` tables kept: the controllers load it
+    with ``--models DIR`` and drive the rig with the changed model."""
+    import dataclasses
+    from platform_ctrl.actuator_model import ActuatorModel
+    from spinehil.residual.space import modified_actuator
+    text = path.read_text()
+    cut = next((text.index(m) for m in ("\n# augmented by spinehil residual", "\n[[augment]]") if m in text), None)
+    tables = "" if cut is None else text[cut:]
+    m = ActuatorModel.load(path)
+    m = modified_actuator(m, [{k: v for k, v in changes.items() if k != "force polynomial"}])
+    if "force polynomial" in changes:
+        m = dataclasses.replace(m, force=dataclasses.replace(
+            m.force, coefficients=np.asarray(m.force.coefficients, float) * changes["force polynomial"]))
+    m.save(path)
+    note = "# changed by spinehil residual: " + ", ".join(f"{k} x{v:.4g}" for k, v in changes.items())
+    write_text(path, path.read_text().rstrip("\n") + "\n" + note + "\n" + tables.lstrip("\n") + ("\n" if tables else ""))
+
+
 def _valve_lines(valve: dict[int, list]) -> dict[int, list[str]]:
     out: dict[int, list[str]] = {}
     for i, items in valve.items():
@@ -369,7 +407,8 @@ def act_on(effects: list[dict], kind: str, out_dir: str | Path, base_files: list
     """Everything the effects found change, written to ``out_dir``: the augmented model
     (:func:`save_augmented` of the first library's view ``effects``), the sensor calibration
     (``calibration.toml``), for vertebra effects the parameter set (``vertebra_params.toml``),
-    and the valves' input effects in the actuators' files. ``report_effects``: the report's
+    the valves' input effects and the identified parameters found changed
+    (:func:`actuator_changes`) in the actuators' files. ``report_effects``: the report's
     effects (:func:`from_report`), which decide the calibration, the parameter set and the
     valves where given. Returns the files."""
     from platform_ctrl.calibration import FILE_NAME
@@ -383,6 +422,10 @@ def act_on(effects: list[dict], kind: str, out_dir: str | Path, base_files: list
             f = out_dir / f"actuator_{i}.toml"
             if f.exists():
                 write_text(f, f.read_text().rstrip("\n") + "\n" + "\n".join(lines) + "\n")
+    if kind == "actuator" and report_effects is not None:
+        for i, ch in actuator_changes(report_effects).items():
+            if (out_dir / f"actuator_{i}.toml").exists():
+                write_actuator_changes(out_dir / f"actuator_{i}.toml", ch)
     if kind == "actuator" and base_files:
         # a models folder drives a rig (--models DIR): the actuators the data left out, as they were
         import shutil
