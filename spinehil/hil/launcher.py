@@ -159,6 +159,15 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                                     if rt_priority and "supervisor" in RT_PRIORITY else [])],
                                  out / "supervisor.log")
     wait_ready(procs["supervisor"], out / "supervisor.log", READY["supervisor"], timeout_s)
+    # the live view (niced) starts up while the others do: it finds the recording when the
+    # recorder makes it, and serves before the run starts
+    live = None
+    if live_port is not None:      # the Foxglove live view: reads the recording; outside procs, the run does not wait for it
+        from spinehil.hil.foxglove_view import LIVE_NICE
+        live = _spawn(["-m", "spinehil.hil.foxglove_view", "live", "--recording", str(out), "--rig", rig,
+                       "--key-file", str(key_file), "--run-id", run_id.hex(), "--port", str(live_port), "--mode", mode,
+                       "--model", facets, *(["--implant", implant] if mode == "implant" else []),
+                       *(["--params", str(params)] if params else [])], out / "live.log", LIVE_NICE)
     for n in names:
         if n == "recorder":
             args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
@@ -178,13 +187,6 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
         if n != names[-1]:
             wait_ready(procs[n], out / f"{n}.log", READY.get(n, READY["supervisor"]), timeout_s)
-    live = None
-    if live_port is not None:      # the Foxglove live view: reads the recording; outside procs, the run does not wait for it
-        from spinehil.hil.foxglove_view import LIVE_NICE
-        live = _spawn(["-m", "spinehil.hil.foxglove_view", "live", "--recording", str(out), "--rig", rig,
-                       "--key-file", str(key_file), "--run-id", run_id.hex(), "--port", str(live_port), "--mode", mode,
-                       "--model", facets, *(["--implant", implant] if mode == "implant" else []),
-                       *(["--params", str(params)] if params else [])], out / "live.log", LIVE_NICE)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),
                      "run_id": run_id.hex(), "preflight": preflight}
     if mode == "implant":
