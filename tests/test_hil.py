@@ -674,3 +674,17 @@ def test_a_valve_input_delay_found_previews_the_wrench_mode_target():
     assert got and max(got[0::2]) < 1e-6          # the target 15 ms ahead, exactly
     assert max(got[1::2]) > 0.05                   # on the ramp it is not the target now
     assert leads("wrench", None, 0.5) == []
+
+
+def test_the_preview_stops_when_the_supervisor_runs_another_program():
+    """The controller previews its own --protocol; where the supervisor's load is not that
+    program's at the supervisor's protocol time, it stops previewing."""
+    from dataclasses import replace
+    from platform_ctrl.calibration import Calibration
+    cal = replace(Calibration.from_channels({}, 6), input_delay=np.full(6, 0.015))
+    ls = Lockstep(build("wrench", load_protocol("demo_wrench"), calibration=cal))
+    ls.ctrl.preview = load_protocol("pure_moment_flexext")       # as if started with another program
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(1.0)
+    assert ls.ctrl.preview is None

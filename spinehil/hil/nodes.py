@@ -534,6 +534,9 @@ class ControllerNode:
         self.mode = MODES[int(msg["mode"][0])]
         self.protocol_load = msg["load"].copy()
         self.t_protocol, self.t_state_rx = float(msg["t_protocol"][0]), now
+        if (self.preview is not None and self.state in ("running", "hold") and not np.allclose(
+                self.preview.target(min(self.t_protocol, self.preview.duration)), self.protocol_load, atol=1e-6)):
+            self.preview = None       # the supervisor runs another program than this one: no preview
         if self.state == "safe" and self.guard.reason is None:
             self._trip(now, "supervisor ordered the safe state")
         return []
