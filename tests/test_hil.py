@@ -688,3 +688,18 @@ def test_the_preview_stops_when_the_supervisor_runs_another_program():
     ls.sup.start(0.0)
     ls.run(1.0)
     assert ls.ctrl.preview is None
+
+
+def test_the_force_loops_step_on_the_sample_clock():
+    """The controller's force loops advance by the time between the rig's samples, not by its
+    own loop clock: a simulated rig starved of CPU samples less often than the wall clock runs
+    (docs/hil.md, "Fewer messages, sequenced start")."""
+    ls = Lockstep(build("wrench", load_protocol("demo_wrench")))
+    ls.sup.arm()
+    ls.sup.start(0.0)
+    ls.run(0.5)
+    node = ls.ctrl
+    assert node.ctrl.t_last == node.t_sample
+    t0 = node.t_sample
+    node.on_sensors(ls.rig.tick(ls.now + 0.004)[0][1], ls.now + 0.004)     # the loop 4 ms on, the rig 1 ms
+    assert node.ctrl.t_last == node.t_sample == pytest.approx(t0 + 1e-3)

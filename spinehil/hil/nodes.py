@@ -618,7 +618,10 @@ class ControllerNode:
             Q_lead = self.pfc.leg_targets(self.preview.target(min(t_ahead, self.preview.duration)) + w_weight)
         u_raw = None
         if self.guard.reason is None:
-            u_raw = self.ctrl.step(now, self.meas, Q_T) if Q_lead is None else self.ctrl.step(now, self.meas, Q_T, Q_lead)
+            # the force loops step on the sample clock: the plant moved by the time between its
+            # samples, which a starved simulated rig makes shorter than the loop's own clock says
+            t = self.t_sample
+            u_raw = self.ctrl.step(t, self.meas, Q_T) if Q_lead is None else self.ctrl.step(t, self.meas, Q_T, Q_lead)
         if u_raw is not None and self.valve is not None:
             u_raw = self.valve(u_raw)                 # a valve dead band found: its inverse
         if self.fresh or self.guard.reason is not None:
