@@ -256,21 +256,11 @@ def _mv3(A, v):
 
 @njit(cache=True)
 def _mm3(A, B):
-    """A B for 3x3 A, B."""
+    """A B for 3x3 A, B (A B^T: pass B.T, a view)."""
     out = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return out
-
-
-@njit(cache=True)
-def _mmt3(A, B):
-    """A B^T for 3x3 A, B."""
-    out = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]
     return out
 
 
@@ -336,7 +326,7 @@ def _wrench_accel(R, p_EE, om, Q, w_spec, B, uvec, c, mass, I_P, g_z):
     M[0] += w_spec[3] + r1 * f2 - r2 * f1
     M[1] += w_spec[4] + r2 * f0 - r0 * f2
     M[2] += w_spec[5] + r0 * f1 - r1 * f0
-    Iw = _mmt3(_mm3(R, I_P), R)
+    Iw = _mm3(_mm3(R, I_P), R.T)
     h = _mv3(Iw, om)
     M[0] -= om[1] * h[2] - om[2] * h[1]
     M[1] -= om[2] * h[0] - om[0] * h[2]
@@ -381,7 +371,7 @@ def advance_platform(P, X, buf, k0, u_V, p_sup_abs, st, geo, spec, dt, n):
                                     p_sup_abs, dt)
         r0, r1, r2 = p_EE[0] - c[0], p_EE[1] - c[1], p_EE[2] - c[2]
         x[:3] = p_EE - p_ref
-        x[3:] = so3_log(_mmt3(R, R_ref))
+        x[3:] = so3_log(_mm3(R, R_ref.T))
         tw[0] = v_c[0] + om[1] * r2 - om[2] * r1
         tw[1] = v_c[1] + om[2] * r0 - om[0] * r2
         tw[2] = v_c[2] + om[0] * r1 - om[1] * r0
