@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from spinehil.hil.launcher import READY, free_port, peer_links, wait_ready
+from spinehil.hil.launcher import free_port, peer_links, wait_ready
 from spinehil.hil.recorder import read_recording
 
 
@@ -18,11 +18,11 @@ def _spawn(args, log):
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
-def _start(args, log, ready="ready: "):
+def _start(args, log):
     """Spawn a process and wait until it has started up (docs/interfaces.md, start order: each
-    once the one before is ready, the rig last)."""
+    once the one before is ready, the rig last); the log is named after the process."""
     p = _spawn(args, log)
-    wait_ready(p, log, ready, 120.0)
+    wait_ready(p, log, log.stem, 120.0)
     return p
 
 
@@ -35,7 +35,7 @@ def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_
                   "--protocol", "demo_wrench", "--expect", "rig,controller,recorder", "--deadline-ms", "100"],
                  tmp_path / "supervisor.log")
     rec = _start(["-m", "spinehil.hil.recorder", *common, *peer_links(mesh), "--out", str(tmp_path / "rec.mcap")],
-                 tmp_path / "recorder.log", READY["recorder"])
+                 tmp_path / "recorder.log")
     ctrl = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh), "--deadline-ms", "100"],
                   tmp_path / "controller.log")
     rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--mode", "wrench",
@@ -100,7 +100,7 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
                   "--deadline-ms", "100"], tmp_path / "supervisor.log")
     procs = {"supervisor": sup}
     procs["recorder"] = _start(["-m", "spinehil.hil.recorder", *common, *peer_links(mesh),
-                                "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log", READY["recorder"])
+                                "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
     procs["model"] = _start(["-m", "spinehil.hil.realtime", "model", *common, *peer_links(mesh), "--mode", "virtual"],
                             tmp_path / "model.log")
     procs["controller"] = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh),
@@ -189,8 +189,7 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
     time.sleep(0.5)
     sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, "--protocol", "demo_wrench",
                   "--expect", "rig,controller,recorder", "--deadline-ms", "100"], tmp_path / "supervisor.log")
-    rec = _start(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log",
-                 READY["recorder"])
+    rec = _start(["-m", "spinehil.hil.recorder", *common, "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
     ctrl = _start(["-m", "spinehil.hil.realtime", "controller", *common, "--deadline-ms", "100"],
                   tmp_path / "controller.log")
     rig = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, "--mode", "wrench", "--deadline-ms", "100"],

@@ -66,13 +66,12 @@ def _spawn(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
 
 
-# the line a process prints once it has started up and its loop (or recording) begins
-READY = {"supervisor": "ready: ", "recorder": "recording "}
-
-
-def wait_ready(proc: subprocess.Popen, log: Path, marker: str, timeout_s: float) -> None:
-    """Wait until ``proc``'s log shows ``marker`` (:data:`READY`), the process exits or
-    ``timeout_s`` passes (the run's watch then tells what happened)."""
+def wait_ready(proc: subprocess.Popen, log: Path, name: str, timeout_s: float) -> None:
+    """Wait until the log of process ``name`` shows it has started up (its loop begins:
+    :data:`spinehil.hil.realtime.READY_LINE`; the recorder's ``recording <path>`` line), the
+    process exits or ``timeout_s`` passes (the run's watch then tells what happened)."""
+    from spinehil.hil.realtime import READY_LINE
+    marker = "recording " if name == "recorder" else READY_LINE
     t_end = time.time() + timeout_s
     while time.time() < t_end and proc.poll() is None:
         try:
@@ -137,7 +136,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     if router:
         common += ["--zenoh-mode", "client"]
     nodes = [r for r in roles(mode) if r != "supervisor"]        # rig, controller[, model]
-    # started one after the other, each once the one before is ready (READY): a process's
+    # started one after the other, each once the one before is ready (wait_ready): a process's
     # start-up (imports, compiled kernels, warm-up: 1-3 s of CPU) starves the 1 kHz loops
     # already running on a 2-core machine, and the rig, last, starts the loop
     names = ["recorder"] + nodes[::-1]
@@ -158,7 +157,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                                   *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
                                     if rt_priority and "supervisor" in RT_PRIORITY else [])],
                                  out / "supervisor.log")
-    wait_ready(procs["supervisor"], out / "supervisor.log", READY["supervisor"], timeout_s)
+    wait_ready(procs["supervisor"], out / "supervisor.log", "supervisor", timeout_s)
     # the live view (niced) starts up while the others do: it finds the recording when the
     # recorder makes it, and serves before the run starts
     live = None
@@ -186,7 +185,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         args += ["--connect", ep] if router else peer_links(mesh)
         procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
         if n != names[-1]:
-            wait_ready(procs[n], out / f"{n}.log", READY.get(n, READY["supervisor"]), timeout_s)
+            wait_ready(procs[n], out / f"{n}.log", n, timeout_s)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),
                      "run_id": run_id.hex(), "preflight": preflight}
     if mode == "implant":

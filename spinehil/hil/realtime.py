@@ -48,6 +48,7 @@ if TYPE_CHECKING:                 # the nodes load lazily: a router process runs
 SPIN_S = 0.0        # no busy-wait: on 2 cores five spinning processes starve each other
 TAKEOVER_LEAD_S = 0.005   # [s] a taking-over rig's clock ahead of the live one (clock jump limit: 0.5 s)
 QUEUE = 4096        # payloads a stream may queue between two polls (beyond: dropped, counted)
+READY_LINE = "ready: "    # what a process prints once started up, as its loop begins (the launcher waits for it)
 IDLE_PERIOD_S = HEARTBEAT_S / 4   # [s] the loop of a node without a tick (the model): its heartbeat and
                                   # slow streams; its wake streams answer at once
 
@@ -462,7 +463,7 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
     elif a.node == "model":
         _warm_up_model(part.make())
     loop = Loop(sess, a.rig, part, run_id, takeover=a.takeover)
-    print(f"ready: {part.name} started up, its loop begins", flush=True)    # the launcher waits for it
+    print(f"{READY_LINE}{part.name} started up, its loop begins", flush=True)
     if a.node == "supervisor":
         node.arm()
         started = {"done": False, "all_alive": None}
