@@ -86,7 +86,7 @@ class Observer:
         from spinehil.hil.messages import Codec, keys
         from spinehil.hil.transport import session
         self.codec = Codec(run["key"], run["run_id"])
-        self.s = session(None, [run["endpoint"]], key=run["key"])
+        self.s = session(None, run["endpoints"], key=run["key"])    # linked to each: it hears every stream
         self.k = keys(run["rig"])
         self.got: dict[str, list] = {st: [] for st in ("sensors", "status", "state", "event", "valves")}
         self.subs = [self.s.declare_subscriber(self.k[st], self._on(st)) for st in self.got]
@@ -139,7 +139,7 @@ def _older_run_valves(procs, run, obs):
 
 def _keyless_liveliness(procs, run, obs):
     from spinehil.hil.transport import session
-    s = session(None, [run["endpoint"]])
+    s = session(None, run["endpoints"])
     try:
         tok = s.liveliness().declare_token(f"{obs.k['alive']}/intruder")
         time.sleep(0.5)
@@ -156,7 +156,7 @@ def _flood(stream: str, keyed: bool) -> Callable:
     def harm(procs, run, obs):
         from spinehil.hil.messages import HEADER, MAGIC, TAG_LEN, TYPE_OF, VERSION, body_size
         from spinehil.hil.transport import session
-        s = session(None, [run["endpoint"]], key=run["key"] if keyed else b"")
+        s = session(None, run["endpoints"], key=run["key"] if keyed else b"")
         try:
             pub = s.declare_publisher(obs.k[stream])
             rng = np.random.default_rng(0)
@@ -327,7 +327,9 @@ def _passes(row: dict) -> bool:
             return True                      # the plant itself is gone: nothing left to hold
         return (row.get("worst_wrench_N") is not None and row["worst_wrench_N"] <= HOLD_N
                 and row["worst_moment_Nm"] <= HOLD_NM and row.get("observed_s", 0.0) >= 0.95 * OBSERVE_S)
-    return row.get("time_to_safe_ms") is None and (row.get("worst_wrench_N") or 0.0) <= HOLD_N
+    return (row.get("time_to_safe_ms") is None and row.get("worst_wrench_N") is not None
+            and row["worst_wrench_N"] <= HOLD_N and row["worst_moment_Nm"] <= HOLD_NM
+            and row.get("observed_s", 0.0) >= 0.95 * OBSERVE_S)
 
 
 def bench_faults(cases: list[str] | None = None, deadline_ms: float = 15.0, progress: bool = True) -> dict:

@@ -104,7 +104,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     its limits (:func:`spinehil.hil.preflight.check`). ``linger_s`` [s]: how long the processes
     go on after the run ended (done or safe) before they are stopped; ``inject``: called once,
     in a thread, when the run is running, as ``inject(procs, run)`` with ``run`` a dict of
-    ``key``, ``run_id``, ``endpoint``, ``rig``, ``out`` (``spinehil bench faults``). ``progress``:
+    ``key``, ``run_id``, ``endpoint`` (the supervisor's), ``endpoints`` (every process's: a
+    session that must hear every stream links to each), ``rig``, ``out`` (``spinehil bench faults``). ``progress``:
     True (a line of state, protocol time, phase and wrench on stderr), False, or a callable
     ``progress(state, t_protocol, phase, status)`` called four times a second (``close()``
     at the end if it has one; :class:`spinehil.demo.Progress`). ``report``: a callable
@@ -191,7 +192,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     if mode == "implant":
         summary["implant"] = implant
     died: dict[str, int] = {}
-    ctx = {"key": key, "run_id": run_id, "endpoint": ep, "rig": rig, "out": out, "inject": inject}
+    ctx = {"key": key, "run_id": run_id, "endpoint": ep, "endpoints": list(mesh),
+           "rig": rig, "out": out, "inject": inject}
     try:
         _watch(procs, ctx, proto, progress, timeout_s, {n: out / f"{n}.log" for n in procs}, died)
     finally:
