@@ -159,10 +159,10 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                                     if rt_priority and "supervisor" in RT_PRIORITY else [])],
                                  out / "supervisor.log")
     wait_ready(procs["supervisor"], out / "supervisor.log", "supervisor", timeout_s)
-    # the live view (niced) starts up while the others do: it finds the recording when the
-    # recorder makes it, and serves before the run starts
+    # the Foxglove live view (niced; outside procs, the run does not wait for it) starts up while
+    # the others do: it reads the recording once the recorder makes it, and serves before the run starts
     live = None
-    if live_port is not None:      # the Foxglove live view: reads the recording; outside procs, the run does not wait for it
+    if live_port is not None:
         from spinehil.hil.foxglove_view import LIVE_NICE
         live = _spawn(["-m", "spinehil.hil.foxglove_view", "live", "--recording", str(out), "--rig", rig,
                        "--key-file", str(key_file), "--run-id", run_id.hex(), "--port", str(live_port), "--mode", mode,
