@@ -115,6 +115,28 @@ def test_losing_the_controller_leaves_the_rig_holding_the_specimen_wrench(mode, 
     assert ls.sup.state == "safe"                  # the rig's event and the missing status tell it
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_the_rigs_hold_on_the_shaft_keeps_the_wrench_whatever_the_noise_and_the_moment(seed):
+    """The rig's hold starts from what it learnt while commanded (the mean forces and pressures,
+    and the commands' offset from its leak balance), so the -40 N on the shaft stays within 5 N
+    through the hold's first second, the loops' transient, for any sensor noise (seed) and
+    moment of the fault. Holding the instant's sample at the model's leak balance drifted
+    5.6-18.7 N on four of these five seeds."""
+    ls = _run(seed=seed)
+    ls.run(4.0 + 0.07 * seed)
+    R, p = ls.rig.rig.pose()
+    w0 = ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q)
+    ls.swap("controller", Silent())
+    worst = np.zeros(6)
+    for _ in range(1000):
+        ls.tick()
+        R, p = ls.rig.rig.pose()
+        worst = np.maximum(worst, np.abs(ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q) - w0))
+    assert ls.rig.hold is not None
+    assert worst[:3].max() <= HOLD_N, worst
+    assert worst[3:].max() <= 0.1 * HOLD_N, worst
+
+
 def test_the_rigs_estop_and_safe_flag_reach_the_supervisor_and_the_controller():
     ls = _run()
     ls.run(2.0)

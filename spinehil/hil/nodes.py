@@ -57,6 +57,15 @@ HOLD_GAIN_V_PER_PA = 2.0 / 1e5
 # this rate, a 0.5 s integral loop through the muscle's dQ/dp (Table 4.2: -157 N/bar). With an
 # empty slot (virtual mode) only the pressures are held: their stiffness holds the pose.
 HOLD_FORCE_RATE_PA_PER_NS = 1.0 / (0.5 * 157.2e-5)
+# What the hold keeps, learnt while the valve commands come (each ms, none more than 2.5 ms late):
+# the forces and pressures are the mean of the last HOLD_REF_S (the load cells' noise, and the
+# stale command's drift before the deadline, are not the value at the fault), and the voltage is
+# the leak balance plus the commands' mean offset from it over HOLD_BIAS_S (the balance from the
+# valve model alone was 0.05 V off: docs/interfaces.md, the rig's hold)
+HOLD_REF_S = 0.02
+HOLD_BIAS_S = 0.1
+HOLD_FRESH_S = 0.0025
+HOLD_BIAS_MAX_V = 0.5      # [V] an offset beyond this is a fault of the commands, not of the model
 # events that send the supervisor to the safe state: e-stop, deadline missed, process dead, limit,
 # clock jump, rig hold (docs/interfaces.md)
 SAFE_EVENTS = (1, 2, 3, 4, 6, 9)
@@ -149,7 +158,8 @@ class RigNode:
     holds each muscle at the pressure it had, by the valves' leak balance and a
     proportional loop on its own pressure sensors (:data:`HOLD_GAIN_V_PER_PA`; the
     leak balance alone drifts, and holding the last command would let a pressure run
-    away). The hold latches until the run ends: valve commands are ignored, every
+    away), from the means it learnt while commanded (:data:`HOLD_REF_S`, :data:`HOLD_BIAS_S`).
+    The hold latches until the run ends: valve commands are ignored, every
     sensor sample carries the safe flag, and one event (rig hold, or e-stop) tells the
     supervisor. A real rig driver does the same (docs/interfaces.md).
     """
@@ -177,6 +187,7 @@ class RigNode:
         self.p_last: np.ndarray | None = None
         self.Q_last: np.ndarray | None = None
         self.Q_hold: np.ndarray | None = None
+        self.Q_ref = self.p_ref = self.u_bias = None     # learnt while commanded (HOLD_REF_S, HOLD_BIAS_S)
         spec = getattr(rig, "specimen", None)
         self.hold_force = getattr(spec, "name", "none") != "none"
 
@@ -197,11 +208,28 @@ class RigNode:
         on, without waiting for the valve deadline."""
         self._lost = self._lost or why
 
+    def _balance(self) -> np.ndarray:
+        return self.rig.hold_voltages() if hasattr(self.rig, "hold_voltages") else self.u.copy()
+
+    def _learn(self, now: float) -> None:
+        """While the commands come: the means the hold starts from (:data:`HOLD_REF_S`,
+        :data:`HOLD_BIAS_S`)."""
+        if self.p_last is None or self.valves.last is None or now - self.valves.last > HOLD_FRESH_S:
+            return
+        if self.p_ref is None:
+            self.Q_ref, self.p_ref, self.u_bias = self.Q_last.copy(), self.p_last.copy(), self.u - self._balance()
+            return
+        a = self.period / HOLD_REF_S
+        self.Q_ref += a * (self.Q_last - self.Q_ref)
+        self.p_ref += a * (self.p_last - self.p_ref)
+        self.u_bias += self.period / HOLD_BIAS_S * (self.u - self._balance() - self.u_bias)
+
     def _enter_hold(self, now: float, why: str) -> list:
         self.hold, self.t_hold = why, now
-        self.p_hold = None if self.p_last is None else self.p_last.copy()
-        self.Q_hold = None if self.Q_last is None else self.Q_last.copy()
-        self.u_hold = self.rig.hold_voltages() if hasattr(self.rig, "hold_voltages") else self.u.copy()
+        learnt = self.p_ref is not None
+        self.p_hold = self.p_ref.copy() if learnt else None if self.p_last is None else self.p_last.copy()
+        self.Q_hold = self.Q_ref.copy() if learnt else None if self.Q_last is None else self.Q_last.copy()
+        self.u_hold = self._balance() + (np.clip(self.u_bias, -HOLD_BIAS_MAX_V, HOLD_BIAS_MAX_V) if learnt else 0.0)
         code = 1 if self._estop else 9
         out = self.codec.encode("event", self.event_seq, self.rig.time, {"code": [code], "t_event": [self.rig.time]},
                                 flags=FLAG_SAFE)
@@ -210,6 +238,8 @@ class RigNode:
 
     def tick(self, now: float) -> list:
         out: list = []
+        if self.hold is None:
+            self._learn(now)
         if self.hold is None and (self._estop or self._lost or self.valves.missed(now)):
             out += self._enter_hold(now, "e-stop" if self._estop else self._lost or
                                     f"no valve command for {self.valves.limit * 1e3:.0f} ms")
