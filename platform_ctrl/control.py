@@ -124,7 +124,8 @@ class Guard:
     """Checks sensors and targets each sample; on the first violation it latches the
     safe state and logs why.
 
-    Safe state: hold the muscle pressure where it was last good, open loop,
+    Safe state: hold the muscle pressure where it was last good (the mean of the last
+    good samples, :data:`GOOD_MEAN_S`), open loop,
     with the identified voltage-pressure map (k1 + k3 of eq. 4.31), so that the
     force stays where it was: the valve's own 5 V centre would drift to its leak
     balance pressure (several bar) and move the leg by hundreds of newtons.
@@ -136,8 +137,10 @@ class Guard:
         self.reason: str | None = None
         self.bad_channel: tuple[int, int] | None = None
         self.events: list[tuple[float, str]] = []
-        self.p_good = np.zeros(n)
-        self.Q_good = np.zeros(n)
+        self.p_good = np.zeros(n)       # [Pa] mean of the last good pressures (GOOD_MEAN_S)
+        self.Q_good = np.zeros(n)       # [N] and forces
+        self._n_good = 0
+        self.hold_force = False         # hold the forces too (a specimen in the slot), see _hold
         self._last = np.full((n, 3), np.nan)    # the previous sample (Q, p, s) of each actuator
         self._same = np.zeros((n, 3), np.int64)
         self._anchor = np.zeros((n, 3))
@@ -210,8 +213,14 @@ class Guard:
             if why is not None:
                 self.trip(t, why)
             else:
-                self.p_good = np.minimum(np.maximum(np.asarray(meas.p, float), 0.0), self.lim.p_max)
-                self.Q_good = np.array(meas.Q, float)
+                p_now = np.minimum(np.maximum(np.asarray(meas.p, float), 0.0), self.lim.p_max)
+                if self._n_good == 0:
+                    self.p_good, self.Q_good = p_now, np.array(meas.Q, float)
+                else:                       # the mean of the last GOOD_MEAN_S, not one noisy sample
+                    a = self.dt / GOOD_MEAN_S
+                    self.p_good = self.p_good + a * (p_now - self.p_good)
+                    self.Q_good = self.Q_good + a * (np.asarray(meas.Q, float) - self.Q_good)
+                self._n_good += 1
                 u_ok = np.minimum(np.maximum(u, self.lim.u_min), self.lim.u_max)
                 self._u_hist.append(u_ok)
                 if len(self._u_hist) > HOLD_HISTORY:
@@ -221,7 +230,8 @@ class Guard:
 
     def _hold(self, meas: Measurement) -> np.ndarray:
         """PI about the hold voltage on the pressure sensor, or on the force sensor
-        where the pressure sensor is the faulty one, or open loop if neither is good."""
+        where the pressure sensor is the faulty one, or open loop if neither is good; with
+        :attr:`hold_force` the held pressure also follows the force (HOLD_FORCE_RATE_PA_PER_NS)."""
         y = np.stack([np.asarray(meas.Q, float), np.asarray(meas.p, float)], axis=1)
         sat = meas.saturation()
         good = np.isfinite(y) & ~sat[:, :2]
@@ -229,6 +239,8 @@ class Guard:
             good[self.bad_channel] = False
         u_corr = np.zeros(len(y))
         for i in range(len(y)):
+            if self.hold_force and good[i, 0] and good[i, 1]:
+                self.p_good[i] -= HOLD_FORCE_RATE_PA_PER_NS * (self.Q_good[i] - y[i, 0]) * self.dt
             if good[i, 1]:
                 e = (self.p_good[i] - y[i, 1]) * PA_PER_N_HOLD      # in force units [N]
             elif good[i, 0]:
@@ -254,8 +266,17 @@ class Guard:
 
 
 HOLD_HISTORY = 100       # samples of good commands kept for the hold
+# [s] the hold's pressures and forces are the mean of the good samples over about this long: the
+# last one alone carries its sensor's noise into the hold (the shaft's wrench then drifted
+# 4.9-5.8 N over 3 s on five noise seeds after a supervisor stall; docs/interfaces.md)
+GOOD_MEAN_S = 0.02
+# With a specimen in the slot a hold also keeps each leg's force where it was, from the load cells:
+# the held pressure moves by -(force error) x this rate, a 0.5 s integral loop through the
+# muscle's dQ/dp (Table 4.2: -157 N/bar); at constant pressure the force creeps with the
+# muscle's hysteresis and heating. With an empty slot only the pressures are held.
+HOLD_FORCE_RATE_PA_PER_NS = 1.0 / (0.5 * 157.2e-5)
 PA_PER_N_HOLD = 1 / 526.0  # pressure errors weighed as force: about 190 N/bar (A at s = 0)
-HOLD_KP = 3e-3         # [V/N] proportional correction of the hold
+HOLD_KP = 1e-2           # [V/N] proportional correction of the hold (1.9 V/bar on the pressure: the rig's hold gain)
 HOLD_KI = 0.03           # [V/(N s)] integral correction of the hold
 
 

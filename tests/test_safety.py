@@ -137,6 +137,27 @@ def test_the_rigs_hold_on_the_shaft_keeps_the_wrench_whatever_the_noise_and_the_
     assert worst[3:].max() <= 0.1 * HOLD_N, worst
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_the_controllers_hold_after_a_supervisor_stall_keeps_the_shafts_wrench(seed):
+    """The supervisor stalls: the controller holds (its state deadline) at the mean of its last
+    good samples, with the rig's pressure gain and, a specimen being in the slot, the rig's force
+    loop; the -40 N on the shaft stays within 5 N for 3 s. From the last sample alone, at a third
+    of the gain and without the force loop, it drifted 4.9-5.8 N on these seeds."""
+    ls = _run(seed=seed)
+    ls.run(4.0 + 0.07 * seed)
+    R, p = ls.rig.rig.pose()
+    w0 = ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q)
+    ls.parts["supervisor"].period = None           # SIGSTOP: the supervisor publishes nothing more
+    worst = np.zeros(6)
+    for _ in range(3000):
+        ls.tick()
+        R, p = ls.rig.rig.pose()
+        worst = np.maximum(worst, np.abs(ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q) - w0))
+    assert ls.ctrl.guard.reason is not None and ls.rig.hold is None     # the controller holds, not the rig
+    assert worst[:3].max() <= HOLD_N, worst
+    assert worst[3:].max() <= 0.1 * HOLD_N, worst
+
+
 def test_the_rigs_estop_and_safe_flag_reach_the_supervisor_and_the_controller():
     ls = _run()
     ls.run(2.0)

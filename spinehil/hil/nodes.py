@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl import kinetostatics as ks
-from platform_ctrl.control import Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
+from platform_ctrl.control import HOLD_FORCE_RATE_PA_PER_NS, Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
 from platform_ctrl.signals import Measurement
 from spinehil.core.errors import InputError
 from spinehil.core.spatial import cross, so3_exp, so3_log
@@ -53,10 +53,8 @@ DEADLINE_S = 0.015
 # voltages, 2 V/bar (the gain of the residual analysis's pressure loop, stable on every leg)
 HOLD_GAIN_V_PER_PA = 2.0 / 1e5
 # With a specimen in the slot (the shaft, a spring, an implant) the hold also keeps each leg's
-# force where it was, from the rig's own load cells: it moves the held pressure by -Q error x
-# this rate, a 0.5 s integral loop through the muscle's dQ/dp (Table 4.2: -157 N/bar). With an
-# empty slot (virtual mode) only the pressures are held: their stiffness holds the pose.
-HOLD_FORCE_RATE_PA_PER_NS = 1.0 / (0.5 * 157.2e-5)
+# force where it was, from the rig's own load cells (platform_ctrl.control.HOLD_FORCE_RATE_PA_PER_NS).
+# With an empty slot (virtual mode) only the pressures are held: their stiffness holds the pose.
 # What the hold keeps, learnt while the valve commands come (each ms, none more than 2.5 ms late):
 # the forces and pressures are the mean of the last HOLD_REF_S (the load cells' noise, and the
 # stale command's drift before the deadline, are not the value at the fault), and the voltage is
@@ -562,6 +560,7 @@ class ControllerNode:
         self.deadlines["state"].seen(now)
         self.state = STATES[int(msg["state"][0])]
         self.mode = MODES[int(msg["mode"][0])]
+        self.guard.hold_force = self.mode != "virtual"      # a specimen in the slot: hold its forces too
         self.protocol_load = msg["load"].copy()
         self.t_protocol, self.t_state_rx = float(msg["t_protocol"][0]), now
         if (self.preview is not None and self.state in ("running", "hold") and not np.allclose(
