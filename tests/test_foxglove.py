@@ -487,13 +487,9 @@ def test_spinehil_run_live_over_zenoh_and_the_companion_file(tmp_path):
     assert {"/tf", "/scene", "/plot/wrench", "/plot/legs", "/plot/state", "/plot/elements"} <= topics, seen
     facts = _check(res["foxglove"])
     assert facts["entities"] == sorted(ENTITIES) and facts["frames"] == ["K0", "K5", "K6", "KP", "TCP"]
-    if "/plot/state" not in seen["messages"]:
-        # seen 2026-12-17 in the first whole runs of this test (the demo ran to its end): the view
-        # logged "Client ... attempted to subscribe to unknown channel: 1" (its first channel,
-        # /plot/state) and the client got none of its messages, every other channel's; the
-        # companion file holds /plot/state. Not traced: a bug of the live view, left visible
-        pytest.xfail("the live view served no /plot/state message (its first channel unknown to the server "
-                     "at the client's subscribe)")
+    # every channel, /plot/state first, is served: the view creates them all before its server
+    # starts (one added while the client subscribed was, now and then, unknown to the server)
+    assert "/plot/state" in seen["messages"], sorted(seen["messages"])
     assert any(m["state_name"] == "running" for m in seen["messages"]["/plot/state"])
 
 

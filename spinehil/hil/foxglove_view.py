@@ -434,6 +434,17 @@ def _schema_of(topic: str, msg) -> tuple[str, str, bytes, str]:
     return s.name, s.encoding, bytes(s.data), "protobuf"
 
 
+def _live_schemas() -> dict[str, tuple[str, str, bytes, str]]:
+    """topic -> :func:`_schema_of` of every channel the live view can serve: :data:`PLOTS` and
+    the three protobuf channels (their message types known before any message)."""
+    from foxglove.messages import FrameTransforms, Log, SceneUpdate
+    out = {t: _schema_of(t, {}) for t in PLOTS}
+    for topic, cls in ((TF_TOPIC, FrameTransforms), (SCENE_TOPIC, SceneUpdate), (EVENTS_TOPIC, Log)):
+        sch = cls.get_schema()
+        out[topic] = (sch.name, sch.encoding, bytes(sch.data), "protobuf")
+    return out
+
+
 def _data_of(msg) -> bytes:
     return json.dumps(msg, allow_nan=False).encode() if isinstance(msg, dict) else bytes(msg.encode())
 
@@ -626,8 +637,15 @@ def live(rig: str, key: bytes, run_id: bytes, connect: list[str] | None = None, 
     inbox = Inbox(Codec(key, run_id))
     stream_of = {keys(rig)[s]: s for s in LIVE_STREAMS}
     ctx = foxglove.Context()
+    # every channel before the server: a channel added while a client connects and subscribes
+    # was, now and then, unknown to the server at the client's subscribe ("attempted to
+    # subscribe to unknown channel"), and the client got none of its messages
+    chans: dict[str, object] = {
+        topic: foxglove.Channel(topic, schema=foxglove.Schema(name=name, encoding=enc, data=sdata),
+                                message_encoding=menc, context=ctx)
+        for topic, (name, enc, sdata, menc) in _live_schemas().items()}
     server = foxglove.start_server(name=f"spinehil {rig}", host=host, port=port, context=ctx)
-    chans: dict[str, object] = {}
+    served: set[str] = set()
     counts = {"published": 0, "accepted": 0, "received": 0}
     with contextlib.ExitStack() as stack:
         stack.callback(server.stop)
@@ -661,11 +679,12 @@ def live(rig: str, key: bytes, run_id: bytes, connect: list[str] | None = None, 
                             chans[topic] = foxglove.Channel(topic, schema=foxglove.Schema(
                                 name=name, encoding=enc, data=sdata), message_encoding=menc, context=ctx)
                         chans[topic].log(_data_of(msg), log_time=now_ns)
+                        served.add(topic)
                         counts["published"] += 1
                     if s != "event":
                         break
             time.sleep(max(0.0, t_next - time.monotonic()))
-    return {**counts, "rejected": inbox.rejected, "reasons": inbox.reasons, "channels": sorted(chans),
+    return {**counts, "rejected": inbox.rejected, "reasons": inbox.reasons, "channels": sorted(served),
             "serving_cpu_s": round(_cpu_s() - cpu0, 2), "serving_wall_s": round(time.monotonic() - t_start, 2)}
 
 
