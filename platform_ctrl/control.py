@@ -276,7 +276,7 @@ GOOD_MEAN_S = 0.02
 # muscle's hysteresis and heating. With an empty slot only the pressures are held.
 HOLD_FORCE_RATE_PA_PER_NS = 1.0 / (0.5 * 157.2e-5)
 PA_PER_N_HOLD = 1 / 526.0  # pressure errors weighed as force: about 190 N/bar (A at s = 0)
-HOLD_KP = 1e-2           # [V/N] proportional correction of the hold (1.9 V/bar on the pressure: the rig's hold gain)
+HOLD_KP = 1e-2           # [V/N] proportional correction of the hold (1.9 V/bar of pressure: the rig's gain)
 HOLD_KI = 0.03           # [V/(N s)] integral correction of the hold
 
 

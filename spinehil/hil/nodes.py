@@ -39,7 +39,8 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl import kinetostatics as ks
-from platform_ctrl.control import HOLD_FORCE_RATE_PA_PER_NS, Guard, ImprovedController, Limits, PlatformForceControl, ThesisController
+from platform_ctrl.control import (HOLD_FORCE_RATE_PA_PER_NS, Guard, ImprovedController, Limits, PlatformForceControl,
+                                   ThesisController)
 from platform_ctrl.signals import Measurement
 from spinehil.core.errors import InputError
 from spinehil.core.spatial import cross, so3_exp, so3_log
