@@ -137,13 +137,16 @@ def test_the_rigs_hold_on_the_shaft_keeps_the_wrench_whatever_the_noise_and_the_
     assert worst[3:].max() <= 0.1 * HOLD_N, worst
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
-def test_the_controllers_hold_after_a_supervisor_stall_keeps_the_shafts_wrench(seed):
+@pytest.mark.parametrize("mode,protocol,seed", [("wrench", "demo_wrench", s) for s in (1, 2, 3, 4, 5)]
+                         + [("virtual", "pure_moment_flexext", s) for s in (1, 2)])
+def test_the_controllers_hold_after_a_supervisor_stall_keeps_the_wrench(mode, protocol, seed):
     """The supervisor stalls: the controller holds (its state deadline) at the mean of its last
     good samples, with the rig's pressure gain and, a specimen being in the slot, the rig's force
-    loop; the -40 N on the shaft stays within 5 N for 3 s. From the last sample alone, at a third
-    of the gain and without the force loop, it drifted 4.9-5.8 N on these seeds."""
-    ls = _run(seed=seed)
+    loop; the -40 N on the shaft stays within 5 N for 3 s, and so does the virtual specimen's
+    wrench under flexion (the pressures alone hold the free platform; the higher gain must not
+    ring there). From the last sample alone, at a third of the gain and without the force loop,
+    the shaft drifted 4.9-5.8 N on these seeds."""
+    ls = _run(mode, protocol, seed=seed)
     ls.run(4.0 + 0.07 * seed)
     R, p = ls.rig.rig.pose()
     w0 = ks.wrench_of_leg_forces(G, R, p, ls.rig.rig.Q)
