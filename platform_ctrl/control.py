@@ -240,7 +240,7 @@ class Guard:
         u_corr = np.zeros(len(y))
         for i in range(len(y)):
             if self.hold_force and good[i, 0] and good[i, 1]:
-                self.p_good[i] -= HOLD_FORCE_RATE_PA_PER_NS * (self.Q_good[i] - y[i, 0]) * self.dt
+                self.p_good[i] = pressure_following_force(self.p_good[i], self.Q_good[i], y[i, 0], self.dt)
             if good[i, 1]:
                 e = (self.p_good[i] - y[i, 1]) * PA_PER_N_HOLD      # in force units [N]
             elif good[i, 0]:
@@ -275,6 +275,13 @@ GOOD_MEAN_S = 0.02
 # muscle's dQ/dp (Table 4.2: -157 N/bar); at constant pressure the force creeps with the
 # muscle's hysteresis and heating. With an empty slot only the pressures are held.
 HOLD_FORCE_RATE_PA_PER_NS = 1.0 / (0.5 * 157.2e-5)
+
+
+def pressure_following_force(p_hold_Pa, Q_hold_N, Q_N, dt_s: float):
+    """A hold's pressure [Pa] after one step dt [s] of the force loop
+    (:data:`HOLD_FORCE_RATE_PA_PER_NS`) that keeps the measured force Q [N] at Q_hold [N]; the
+    controller's hold and the rig's share it."""
+    return p_hold_Pa - HOLD_FORCE_RATE_PA_PER_NS * (Q_hold_N - Q_N) * dt_s
 PA_PER_N_HOLD = 1 / 526.0  # pressure errors weighed as force: about 190 N/bar (A at s = 0)
 HOLD_KP = 1e-2           # [V/N] proportional correction of the hold (1.9 V/bar of pressure: the rig's gain)
 HOLD_KI = 0.03           # [V/(N s)] integral correction of the hold

@@ -674,10 +674,6 @@ def live(rig: str, key: bytes, run_id: bytes, connect: list[str] | None = None, 
                         continue
                     counts["accepted"] += 1
                     for topic, msg in views.on(m, now_ns):
-                        if topic not in chans:
-                            name, enc, sdata, menc = _schema_of(topic, msg)
-                            chans[topic] = foxglove.Channel(topic, schema=foxglove.Schema(
-                                name=name, encoding=enc, data=sdata), message_encoding=menc, context=ctx)
                         chans[topic].log(_data_of(msg), log_time=now_ns)
                         served.add(topic)
                         counts["published"] += 1

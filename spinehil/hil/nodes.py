@@ -39,8 +39,8 @@ import numpy as np
 from numba import njit
 
 from platform_ctrl import kinetostatics as ks
-from platform_ctrl.control import (HOLD_FORCE_RATE_PA_PER_NS, Guard, ImprovedController, Limits, PlatformForceControl,
-                                   ThesisController)
+from platform_ctrl.control import (Guard, ImprovedController, Limits, PlatformForceControl, ThesisController,
+                                   pressure_following_force)
 from platform_ctrl.signals import Measurement
 from spinehil.core.errors import InputError
 from spinehil.core.spatial import cross, so3_exp, so3_log
@@ -54,7 +54,7 @@ DEADLINE_S = 0.015
 # voltages, 2 V/bar (the gain of the residual analysis's pressure loop, stable on every leg)
 HOLD_GAIN_V_PER_PA = 2.0 / 1e5
 # With a specimen in the slot (the shaft, a spring, an implant) the hold also keeps each leg's
-# force where it was, from the rig's own load cells (platform_ctrl.control.HOLD_FORCE_RATE_PA_PER_NS).
+# force where it was, from the rig's own load cells (platform_ctrl.control.pressure_following_force).
 # With an empty slot (virtual mode) only the pressures are held: their stiffness holds the pose.
 # What the hold keeps, learnt while the valve commands come (each ms, none more than 2.5 ms late):
 # the forces and pressures are the mean of the last HOLD_REF_S (the load cells' noise, and the
@@ -244,7 +244,7 @@ class RigNode:
                                     f"no valve command for {self.valves.limit * 1e3:.0f} ms")
         if self.hold is not None and self.p_hold is not None and self.u_hold is not None:
             if self.hold_force and self.Q_hold is not None:
-                self.p_hold = self.p_hold - HOLD_FORCE_RATE_PA_PER_NS * (self.Q_hold - self.Q_last) * self.period
+                self.p_hold = pressure_following_force(self.p_hold, self.Q_hold, self.Q_last, self.period)
             self.u = np.clip(self.u_hold + HOLD_GAIN_V_PER_PA * (self.p_hold - self.p_last), 0.0, 10.0)
         meas = self.rig.step(self.u)
         self.p_last = np.asarray(meas.p, float).copy()
