@@ -225,3 +225,62 @@ def test_the_ball_and_socket_implant_test_runs_over_zenoh(tmp_path):
     res = run_hil("implant_ball_socket", tmp_path / "run", progress=False, deadline_ms=100.0)
     assert res["safe_state"] is False, res["processes"]
     assert res["force_rms_error_N"] < 10.0
+
+
+def test_a_stopped_recorder_loses_its_liveliness_token_within_its_lease(tmp_path):
+    """SIGSTOP leaves a process's sockets open, so only the link lease tells its peers that it
+    stopped: the recorder's session announces the stream deadline (docs/interfaces.md,
+    Deadlines), so its token goes well inside Zenoh's default lease of 10 s, and the supervisor
+    sees a stopped recorder as a dead one. How fast is measured by `spinehil bench faults`
+    (recorder SIGSTOP), not here."""
+    from spinehil.hil.transport import session
+    key = tmp_path / "run.key"
+    key.write_bytes(b"0123456789abcdef")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    kinds = []
+    with session([ep], key=b"0123456789abcdef") as s:
+        s.liveliness().declare_subscriber("spinehil/sim/alive/**",
+                                          lambda smp: kinds.append((time.monotonic(), str(smp.kind))))
+        rec = _start(["-m", "spinehil.hil.recorder", "--key-file", str(key), "--connect", ep,
+                      "--out", str(tmp_path / "rec.mcap")], tmp_path / "recorder.log")
+        try:
+            t_end = time.monotonic() + 10.0
+            while not kinds and time.monotonic() < t_end:
+                time.sleep(0.01)
+            assert kinds and "PUT" in kinds[0][1], kinds
+            time.sleep(1.0)                       # running, it keeps its token
+            assert not any("DELETE" in k for _, k in kinds), kinds
+            rec.send_signal(signal.SIGSTOP)
+            t_stop = time.monotonic()
+            while not any("DELETE" in k for _, k in kinds) and time.monotonic() - t_stop < 3.0:
+                time.sleep(0.005)
+            gone = [t for t, k in kinds if "DELETE" in k]
+            assert gone and gone[0] - t_stop < 1.0, kinds
+        finally:
+            rec.send_signal(signal.SIGCONT)
+            _stop_all([rec])
+
+
+def test_a_token_lost_before_the_start_holds_the_start_back(tmp_path):
+    """Before the start nothing is loaded: a recorder stopped past its lease (as a start-up that
+    starves it can) delays the start until its token is back, and the run then starts."""
+    key = tmp_path / "run.key"
+    key.write_bytes(b"0123456789abcdef")
+    mesh = []
+    common = ["--key-file", str(key)]
+    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, *peer_links(mesh), "--protocol", "demo_wrench",
+                  "--expect", "recorder", "--start-delay", "3.0", "--deadline-ms", "100"], tmp_path / "supervisor.log")
+    rec = _start(["-m", "spinehil.hil.recorder", *common, *peer_links(mesh), "--out", str(tmp_path / "rec.mcap"),
+                  "--lease-ms", "15"], tmp_path / "recorder.log")
+    try:
+        time.sleep(1.0)                              # armed, counting down its start delay
+        rec.send_signal(signal.SIGSTOP)
+        time.sleep(0.3)                              # 20 leases
+        rec.send_signal(signal.SIGCONT)
+        t_end = time.time() + 30.0
+        while "running: protocol" not in (log := (tmp_path / "supervisor.log").read_text()) \
+                and time.time() < t_end and sup.poll() is None:
+            time.sleep(0.1)
+    finally:
+        _stop_all([sup, rec])
+    assert "running: protocol" in log, log

@@ -31,12 +31,12 @@ from spinehil.hil.transport import new_key_file, session
 # SCHED_FIFO priorities of a run with rt_priority: the force loop first, then the rig's
 # sampling; the model, supervisor, recorder and display share what is left
 RT_PRIORITY = {"controller": 80, "rig": 70}
-# Under the normal scheduler the recorder runs at nice 10, so that on a busy machine the
-# 1 kHz loop (rig, controller, model) wins the CPU and the recorder works off its zenoh
-# FIFO (2^18 samples) a little later; not with --rt, where beside two SCHED_FIFO loops a
-# niced recorder falls behind by more than a SIGKILL may lose (one flush, 100 ms)
-# (docs/hil.md, "Cheaper hot paths, recorder niced").
-NICE = {"recorder": 10}
+# Under the normal scheduler the recorder's Python loop runs at nice 10, so that on a busy
+# machine the 1 kHz loop (rig, controller, model) wins the CPU and the recorder works off its
+# zenoh queue a little later; not with --rt, where beside two SCHED_FIFO loops a niced recorder
+# falls behind by more than a SIGKILL may lose (one flush, 100 ms) (docs/hil.md, "Cheaper hot
+# paths, recorder niced"). Zenoh's threads keep nice 0: their keep-alives hold its lease.
+RECORDER_LOOP_NICE = 10
 
 
 def free_port() -> int:
@@ -93,7 +93,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     (implant mode, simulated rig): elastomeric or ball_socket (default: the protocol's specimen).
     ``rt_priority``: run rig and controller under SCHED_FIFO (:data:`RT_PRIORITY`) where the
     system allows it (Linux, CAP_SYS_NICE); the others keep the normal scheduler. Without it
-    the recorder runs niced (:data:`NICE`). ``router``: the processes in zenoh client mode
+    the recorder's loop runs niced (:data:`RECORDER_LOOP_NICE`). ``router``: the processes in zenoh client mode
     through a router process (the several-hosts configuration of docs/interfaces.md, here
     on loopback) instead of peer to peer. ``models``: a folder of identified actuator models
     the controller uses (``spinehil identify --out DIR``; default the shipped ones; a
@@ -171,7 +171,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     for n in names:
         if n == "recorder":
             args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
-                    "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001"]
+                    "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001",
+                    "--lease-ms", str(deadline_ms), "--loop-nice", str(0 if rt_priority else RECORDER_LOOP_NICE)]
         elif n == "rig":
             args = ["-m", "spinehil.hil.realtime", "rig", *common, *timing, "--mode", mode, "--effects", effects,
                     "--implant", implant, "--protocol", protocol_name, *rt[n]]
@@ -184,7 +185,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
                     *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
         args += ["--connect", ep] if router else peer_links(mesh)
-        procs[n] = _spawn(args, out / f"{n}.log", 0 if rt_priority else NICE.get(n, 0))
+        procs[n] = _spawn(args, out / f"{n}.log")
         if n != names[-1]:
             wait_ready(procs[n], out / f"{n}.log", n, timeout_s)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),

@@ -55,6 +55,11 @@ SEQ_MAX = 0xFFFFFFFF
 # 50 of them; each message costs its sender and every receiver about 0.1 ms of CPU in zenoh on a
 # 2-core machine, so a faster beat only takes the CPU the 1 kHz loops need (docs/hil.md, Stalls)
 HEARTBEAT_S = 0.02
+# [s] the lab's stream deadline (docs/interfaces.md): a consumer that hears nothing valid on a
+# 1 kHz stream for this long goes safe, so the rig holds within 20 ms of the last good sample
+# (15 ms + one cycle); the recorder's Zenoh link lease is the same, for the process that no
+# stream's consumer watches
+DEADLINE_S = 0.015
 SCHEMA_FILE = Path(__file__).resolve().parent / "schema.json"
 
 # type id -> (name, list of (field, count, unit)) ; every field is f64

@@ -45,11 +45,8 @@ from platform_ctrl.signals import Measurement
 from spinehil.core.errors import InputError
 from spinehil.core.spatial import cross, so3_exp, so3_log
 from spinehil.hil import coupling
-from spinehil.hil.messages import EVENT_CODES, FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Inbox
+from spinehil.hil.messages import DEADLINE_S, EVENT_CODES, FLAG_SAFE, FLAG_TAKEOVER, MODES, STATES, Codec, Inbox
 
-# Consumer deadline of the 1 kHz streams: a safe hold within 20 ms of the last
-# good sample (15 ms + one cycle), issue 5.
-DEADLINE_S = 0.015
 # The rig's own pressure hold: a proportional loop on its pressure sensors about the leak-balance
 # voltages, 2 V/bar (the gain of the residual analysis's pressure loop, stable on every leg)
 HOLD_GAIN_V_PER_PA = 2.0 / 1e5

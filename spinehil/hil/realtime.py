@@ -480,7 +480,11 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
                 who = str(r.key_expr).rsplit("/", 1)[-1]
                 if r.kind == zenoh.SampleKind.DELETE:
                     present.discard(who)
-                    if node.state not in ("safe", "done", "idle"):
+                    if not started["done"]:
+                        # before the start nothing is loaded: the start waits until every
+                        # process is back (a starved start-up can outlast the recorder's lease)
+                        started["all_alive"] = None
+                    elif node.state not in ("safe", "done", "idle"):
                         node.safe(t, f"process {who} is dead (liveliness lost)")
                 else:
                     present.add(who)

@@ -65,9 +65,9 @@ import numpy as np
 from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_text
-from spinehil.hil.messages import (FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
+from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
                                    Codec, Message, body_size, keys, layout, parse_run_id, schema)
-from spinehil.hil.transport import DEFAULT_PORT, read_key, session
+from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session
 
 # [s] the recorder's sleep between drains: its ring holds ~1.2 s of the streams, and each wake-up
 # of a niced process costs the 1 kHz loops CPU on a 2-core machine (docs/hil.md, Stalls)
@@ -1083,7 +1083,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
            listen: list[str] | None = None, metadata: dict | None = None,
            flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False, stop=None,
            queue: int = QUEUE_SAMPLES, zenoh_mode: str = "peer", run_id: bytes | None = None,
-           heartbeat_period: float = HEARTBEAT_S) -> Path:
+           heartbeat_period: float = HEARTBEAT_S, lease_s: float = DEADLINE_S, loop_nice: int = 0) -> Path:
     """Subscribe to ``spinehil/<rig>/**`` and record until ``stop()`` is true (or SIGTERM/SIGINT
     when run as the process); publish the recorder's heartbeat (:class:`Heartbeat`) on
     :func:`heartbeat_key` meanwhile.
@@ -1095,7 +1095,15 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
     stamps ``log_time`` when it takes a sample, measures the lag (:class:`LagMonitor`),
     flushes on time and beats. ``run_id``: the run's id (the metadata's ``run_id``, messages
     of another run counted bad, the heartbeat's run id); None: every run id is recorded and
-    the metadata say ``unknown``."""
+    the metadata say ``unknown``. ``lease_s`` [s]: the Zenoh link lease of the session that
+    carries the recorder's liveliness token (:func:`~spinehil.hil.transport.token_session`,
+    linked to the first of ``connect``), default the lab's stream deadline: no consumer
+    watches a stream of the recorder's, so that lease is how the supervisor sees it stopped
+    (its token dropped) within the deadline; its heartbeat, from the Python loop, is the 1 s
+    backstop for a loop that stalls while the process runs.
+    ``loop_nice``: the nice increment of that loop's thread alone (Linux; elsewhere the whole
+    process), so that it yields the CPU while Zenoh's threads, at the process's own priority,
+    keep sending the keep-alives that hold the lease."""
     import zenoh
 
     if queue < 1:
@@ -1104,11 +1112,16 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
     meta = {"rig": rig, **(metadata or {})}
     heart = Heartbeat(heartbeat_codec(key, run_id), heartbeat_period)
     with session(listen, connect, zenoh_mode, key) as sess:
+        # the token on a session of its own, linked to the first endpoint (the supervisor's or
+        # the router's) with the short lease; without an endpoint, on the recording session
+        alive = token_session(connect[:1], zenoh_mode, key, lease_s) if connect else None
         rec = Recorder(path, meta, key=key, run_id=run_id, flush_interval=flush_interval, fsync=fsync,
                        queue_bound=queue)
         sub = sess.declare_subscriber(f"spinehil/{rig}/**", zenoh.handlers.RingChannel(queue))
         beat_pub = sess.declare_publisher(heartbeat_key(rig), congestion_control=zenoh.CongestionControl.DROP)
-        token = sess.liveliness().declare_token(f"{keys(rig)['alive']}/recorder")
+        token = (alive or sess).liveliness().declare_token(f"{keys(rig)['alive']}/recorder")
+        if loop_nice:
+            _nice_this_thread(loop_nice)
 
         def beat(now: float) -> None:
             if heart.due(now):
@@ -1147,8 +1160,21 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
             sub.undeclare()
             beat_pub.undeclare()
             token.undeclare()
+            if alive is not None:
+                alive.close()
     print(f"recorded {rec.count} messages to {path}", flush=True)
     return path
+
+
+def _nice_this_thread(increment: int) -> None:
+    """Lower the calling thread's priority by ``increment`` (Linux: ``setpriority`` on the
+    thread id, threads being tasks; elsewhere ``os.nice``, the whole process)."""
+    import threading
+    if sys.platform.startswith("linux"):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+    else:
+        os.nice(increment)
 
 
 def _parse_meta(items: list[str]) -> dict:
@@ -1179,6 +1205,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--meta", action="append", default=[], help="run metadata KEY=VALUE (protocol, mode, model, ...)")
     r.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, help="[s], at most 0.1")
     r.add_argument("--fsync", action="store_true", help="fsync on every flush (power-loss safe)")
+    r.add_argument("--lease-ms", type=float, default=1e3 * DEADLINE_S,
+                   help="Zenoh link lease [ms]: the peers drop the recorder's link and liveliness token when "
+                        "they hear nothing from it for this long (a stopped process); default the stream deadline")
+    r.add_argument("--loop-nice", type=int, default=0,
+                   help="lower the priority of the recorder's Python loop (drain and write) by this nice "
+                        "increment, 0-19, and not that of Zenoh's threads (default 0)")
     r.add_argument("--queue", type=int, default=QUEUE_SAMPLES,
                    help="samples the recorder may fall behind; beyond, the oldest are dropped (and counted)")
     for name, hlp in (("info", "summary of a recording"), ("csv", "export channel CSV files"),
@@ -1209,6 +1241,10 @@ def main(argv: list[str] | None = None) -> int:
         run_id = parse_run_id(args.run_id) if getattr(args, "run_id", None) else None
         allow = getattr(args, "allow_unauthenticated", False)
         if args.cmd == "record":
+            if not 1.0 <= args.lease_ms <= 3.6e6:         # NaN fails too
+                raise InputError(f"--lease-ms {args.lease_ms}: must be from 1 to 3600000 ms")
+            if not 0 <= args.loop_nice <= 19:
+                raise InputError(f"--loop-nice {args.loop_nice}: must be from 0 to 19")
             stop = {"now": False}
 
             def _stop(signum, frame) -> None:
@@ -1218,7 +1254,8 @@ def main(argv: list[str] | None = None) -> int:
             record(args.rig, args.out, key if args.key_file else None,
                    [f"tcp/127.0.0.1:{DEFAULT_PORT}"] if args.connect is None else args.connect, args.listen or [], _parse_meta(args.meta),
                    args.flush_interval, args.fsync, stop=lambda: stop["now"], queue=args.queue,
-                   zenoh_mode=args.zenoh_mode, run_id=run_id)
+                   zenoh_mode=args.zenoh_mode, run_id=run_id, lease_s=1e-3 * args.lease_ms,
+                   loop_nice=args.loop_nice)
         elif args.cmd == "info":
             rec = read_recording(args.recording, key, run_id)
             print(json.dumps({"path": rec.path, "complete": rec.complete, "damage": rec.damage,

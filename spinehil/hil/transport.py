@@ -54,13 +54,16 @@ def _dictionary_file(user: str, password: str) -> str:
 
 
 def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
-                 key: bytes = b""):
+                 key: bytes = b"", lease_s: float | None = None):
     """A Zenoh configuration, multicast scouting off: ``mode`` peer (the default: every
     process meshes with the ones it connects to), client (through a router: it connects,
     listens on nothing) or router (a :func:`route` process; docs/interfaces.md).
     ``listen``, ``connect``: endpoints such as ``tcp/127.0.0.1:7447``. ``key``: the run key;
     given, the session authenticates to its peers and accepts only peers that do
-    (:func:`zenoh_credentials`)."""
+    (:func:`zenoh_credentials`). ``lease_s`` [s]: the session's link lease (Zenoh's default
+    10 s when None): the peers close their link to this session, and drop its liveliness
+    tokens, when they hear nothing from it, data or keep-alive (four a lease, sent by Zenoh's
+    own threads), for that long; so a stopped process's token goes as a killed one's does."""
     import zenoh
     if mode not in ZENOH_MODES:
         raise InputError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
@@ -73,6 +76,10 @@ def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = No
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if lease_s is not None:
+        if not 1e-3 <= lease_s <= 3600.0:          # NaN fails too
+            raise InputError(f"zenoh lease {lease_s} s: must be from 1 ms to 1 h")
+        conf.insert_json5("transport/link/tx/lease", str(round(1e3 * lease_s)))
     if key:
         user, password = zenoh_credentials(key)
         conf.insert_json5("transport/auth/usrpwd", json.dumps(
@@ -81,13 +88,28 @@ def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = No
 
 
 def session(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
-            key: bytes = b""):
+            key: bytes = b"", lease_s: float | None = None):
     """The process's Zenoh session (:func:`zenoh_config`); a peer given no endpoint to listen on
     listens on a free loopback port."""
     import zenoh
     if mode == "peer" and not listen:
         listen = ["tcp/127.0.0.1:0"]
-    return zenoh.open(zenoh_config(listen, connect, mode, key))
+    return zenoh.open(zenoh_config(listen, connect, mode, key, lease_s))
+
+
+def token_session(connect: list[str], mode: str = "peer", key: bytes = b"", lease_s: float | None = None):
+    """A session for a liveliness token alone: linked to ``connect`` only (the supervisor's or
+    the router's endpoint), listening on nothing and gossiping nothing, so no other process
+    links to it, with the link lease ``lease_s`` [s]. The supervisor (or the router) then
+    drops the token when it hears nothing from this session for ``lease_s``, and no busy peer
+    can close its link for it: the short lease is kept between two processes (the recorder's,
+    docs/interfaces.md, Deadlines)."""
+    import zenoh
+    conf = zenoh_config(None, connect, "client" if mode == "client" else "peer", key, lease_s)
+    if mode != "client":
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+    return zenoh.open(conf)
 
 
 def route(listen: list[str], connect: list[str] | None = None, key: bytes = b"") -> int:
