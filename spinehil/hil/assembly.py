@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from spinehil.core.errors import InputError
-from spinehil.hil.messages import MODES, NO_RUN, Codec
+from spinehil.hil.messages import MODES, NO_RUN, Codec, supervisor_watch_s
 from spinehil.hil.nodes import DEADLINE_S, HEARTBEAT_BACKSTOP_S, ControllerNode, ModelNode, ReplayRigNode, RigNode, SupervisorNode
 from spinehil.hil.specimens import ImplantSpecimen, free_slot, implant_of, share_axes_of, specimen_of
 
@@ -153,7 +153,7 @@ def _supervisor(protocol, codec: Codec, mode: str, deadline_s: float):
         raise InputError("build: the supervisor needs a protocol")
     # the heartbeat watch is the backstop: each stall is caught first by its consumer's deadline
     # (the rig's valves, the controller's sensors, wrench and state), so it waits HEARTBEAT_BACKSTOP_S
-    return lambda: SupervisorNode(protocol, codec, mode, status_deadline=max(0.05, 2 * deadline_s),
+    return lambda: SupervisorNode(protocol, codec, mode, status_deadline=supervisor_watch_s(deadline_s),
                                   heartbeat_deadline=max(HEARTBEAT_BACKSTOP_S, 2 * deadline_s))
 
 

@@ -57,9 +57,18 @@ SEQ_MAX = 0xFFFFFFFF
 HEARTBEAT_S = 0.02
 # [s] the lab's stream deadline (docs/interfaces.md): a consumer that hears nothing valid on a
 # 1 kHz stream for this long goes safe, so the rig holds within 20 ms of the last good sample
-# (15 ms + one cycle); the recorder's Zenoh link lease is the same, for the process that no
-# stream's consumer watches
+# (15 ms + one cycle)
 DEADLINE_S = 0.015
+
+
+def supervisor_watch_s(deadline_s: float) -> float:
+    """[s] how long the supervisor waits on what it alone watches, the controller's status and
+    the recorder's Zenoh link lease: twice the stream deadline ``deadline_s`` [s], 50 ms at
+    least (at the deadline itself both ended runs on this 2-core machine for nothing:
+    docs/hil.md, "The recorder's lease")."""
+    return max(0.05, 2.0 * deadline_s)
+
+
 SCHEMA_FILE = Path(__file__).resolve().parent / "schema.json"
 
 # type id -> (name, list of (field, count, unit)) ; every field is f64

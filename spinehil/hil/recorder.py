@@ -66,7 +66,7 @@ from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_text
 from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
-                                   Codec, Message, body_size, keys, layout, parse_run_id, schema)
+                                   Codec, Message, body_size, keys, layout, parse_run_id, schema, supervisor_watch_s)
 from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session
 
 # [s] the recorder's sleep between drains: its ring holds ~1.2 s of the streams, and each wake-up
@@ -1083,7 +1083,8 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
            listen: list[str] | None = None, metadata: dict | None = None,
            flush_interval: float = FLUSH_INTERVAL_S, fsync: bool = False, stop=None,
            queue: int = QUEUE_SAMPLES, zenoh_mode: str = "peer", run_id: bytes | None = None,
-           heartbeat_period: float = HEARTBEAT_S, lease_s: float = DEADLINE_S, loop_nice: int = 0) -> Path:
+           heartbeat_period: float = HEARTBEAT_S, lease_s: float = supervisor_watch_s(DEADLINE_S),
+           loop_nice: int = 0) -> Path:
     """Subscribe to ``spinehil/<rig>/**`` and record until ``stop()`` is true (or SIGTERM/SIGINT
     when run as the process); publish the recorder's heartbeat (:class:`Heartbeat`) on
     :func:`heartbeat_key` meanwhile.
@@ -1097,10 +1098,11 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
     of another run counted bad, the heartbeat's run id); None: every run id is recorded and
     the metadata say ``unknown``. ``lease_s`` [s]: the Zenoh link lease of the session that
     carries the recorder's liveliness token (:func:`~spinehil.hil.transport.token_session`,
-    linked to the first of ``connect``), default the lab's stream deadline: no consumer
-    watches a stream of the recorder's, so that lease is how the supervisor sees it stopped
-    (its token dropped) within the deadline; its heartbeat, from the Python loop, is the 1 s
-    backstop for a loop that stalls while the process runs.
+    linked to the first of ``connect``), default the supervisor's watch at the lab's stream
+    deadline (:func:`~spinehil.hil.messages.supervisor_watch_s`, 50 ms): no consumer watches a
+    stream of the recorder's, so that lease is how the supervisor sees it stopped (its token
+    dropped); its heartbeat, from the Python loop, is the 1 s backstop for a loop that stalls
+    while the process runs.
     ``loop_nice``: the nice increment of that loop's thread alone (Linux; elsewhere the whole
     process), so that it yields the CPU while Zenoh's threads, at the process's own priority,
     keep sending the keep-alives that hold the lease."""
@@ -1205,9 +1207,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--meta", action="append", default=[], help="run metadata KEY=VALUE (protocol, mode, model, ...)")
     r.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, help="[s], at most 0.1")
     r.add_argument("--fsync", action="store_true", help="fsync on every flush (power-loss safe)")
-    r.add_argument("--lease-ms", type=float, default=1e3 * DEADLINE_S,
-                   help="Zenoh link lease [ms]: the peers drop the recorder's link and liveliness token when "
-                        "they hear nothing from it for this long (a stopped process); default the stream deadline")
+    r.add_argument("--lease-ms", type=float, default=1e3 * supervisor_watch_s(DEADLINE_S),
+                   help="Zenoh link lease [ms] of the session with the recorder's liveliness token: the supervisor "
+                        "drops the token when it hears nothing from it for this long (a stopped process); default "
+                        "twice the stream deadline, 50 ms at least")
     r.add_argument("--loop-nice", type=int, default=0,
                    help="lower the priority of the recorder's Python loop (drain and write) by this nice "
                         "increment, 0-19, and not that of Zenoh's threads (default 0)")
