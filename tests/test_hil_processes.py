@@ -231,8 +231,8 @@ def test_a_stopped_recorder_loses_its_liveliness_token_within_its_lease(tmp_path
     """SIGSTOP leaves a process's sockets open, so only the link lease tells its peers that it
     stopped: the recorder's token session announces the supervisor's watch (docs/interfaces.md,
     Deadlines: 50 ms at the default deadline), so its token goes well inside Zenoh's default
-    lease of 10 s, and the supervisor sees a stopped recorder as a dead one. How fast is measured by `spinehil bench faults`
-    (recorder SIGSTOP), not here."""
+    lease of 10 s, and the supervisor sees a stopped recorder as a dead one. How fast is
+    measured by `spinehil bench faults` (recorder SIGSTOP), not here."""
     from spinehil.hil.transport import session
     key = tmp_path / "run.key"
     key.write_bytes(b"0123456789abcdef")
