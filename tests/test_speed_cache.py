@@ -89,6 +89,31 @@ def test_separation_bound_is_below_the_distance(params):
     assert checked > 100
 
 
+def test_plane_gaps_are_below_the_distance(params):
+    """The plane gaps of the cylinders (along the C6 face normal and along the C5 face normal)
+    never exceed the distance between the plates (coal's, at a tight tolerance), and the C5
+    face's gap is the larger one at some poses (it proves poses apart that the C6 face does not)."""
+    seg = Segment(params)
+    seg.separation_bounds = False
+    rng = np.random.default_rng(4)
+    req = coal.DistanceRequest()
+    req.gjk_tolerance = 1e-12
+    checked, by_c5 = 0, 0
+    for R, p, _ in _walk(seg, rng, 800):
+        seg.wrench(R, p)
+        for k, pair in enumerate(seg.facet_pairs):
+            R5, p5 = seg._R5s[k].copy(), seg._p5s[k].copy()
+            res = coal.DistanceResult()
+            coal.distance(pair.shape5, coal.Transform3s(R5, p5), pair.shape6, pair.tf6, req, res)
+            assert seg._gaps[k] <= max(res.min_distance, 0.0) + 1e-12, (seg._gaps[k], res.min_distance)
+            a6 = pair.face6_sign * pair.R_K6_C6[:, 2]
+            c = abs(a6 @ R5[:, 2])
+            gap6 = a6 @ p5 - c * pair.h5 - pair.r5 * np.sqrt(1 - c * c) - a6 @ pair.p_K6_C6 - pair.h6
+            by_c5 += bool(seg._gaps[k] > 0.0 >= gap6)
+            checked += seg._gaps[k] > 0.0
+    assert checked > 100 and by_c5 > 0, (checked, by_c5)
+
+
 def test_compiled_jacobians_match_pinocchio(segment):
     rng = np.random.default_rng(1)
     fid = segment.model.getFrameId("K5")

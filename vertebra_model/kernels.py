@@ -554,10 +554,11 @@ def point_jacobian(J, p):
 def facet_poses(R, t, geo):
     """World poses of the C5 facet frames for the joint frame pose (R, t), and a gap.
 
-    Returns (n, 3, 3) rotations, (n, 3) positions and (n,) gaps [m] along the
-    C6 face normal between the C5 cylinder's lowest point and the C6 face: a
-    positive gap proves the plates apart (a separating plane), so coal need not
-    be asked; it is exact for cylinders and conservative otherwise.
+    Returns (n, 3, 3) rotations, (n, 3) positions and (n,) gaps [m]: the larger of the gap
+    along the C6 face normal between the C5 cylinder's lowest point and the C6 face, and the
+    gap along the C5 face normal between the C6 cylinder's nearest point and the C5 face. Each
+    is a lower bound of the distance between the cylinders (a separating plane where
+    positive), so a positive gap proves the plates apart and coal need not be asked.
     """
     n = geo.shape[0]
     rows = np.empty((n, 13))
@@ -580,7 +581,14 @@ def _facet_poses_into(R, t, geo, rows):
         cz = abs(a60 * f[2] + a61 * f[5] + a62 * f[8])
         low5 = ((f[9] * a60 + f[10] * a61 + f[11] * a62)
                 - (cz * g[G_H5] + g[G_R5] * math.sqrt(max(0.0, 1.0 - cz * cz))))
-        f[12] = low5 - ((g[G_P6] * a60 + g[G_P6 + 1] * a61 + g[G_P6 + 2] * a62) + g[G_H6])
+        gap6 = low5 - ((g[G_P6] * a60 + g[G_P6 + 1] * a61 + g[G_P6 + 2] * a62) + g[G_H6])
+        # the same along the C5 face normal a5 (from C5 towards C6): the C6 shape's lowest point
+        s5 = g[G_S5]
+        a50, a51, a52 = s5 * f[2], s5 * f[5], s5 * f[8]
+        low6 = ((g[G_P6] * a50 + g[G_P6 + 1] * a51 + g[G_P6 + 2] * a52)
+                - (cz * g[G_H6] + g[G_RR6] * math.sqrt(max(0.0, 1.0 - cz * cz))))
+        gap5 = low6 - ((f[9] * a50 + f[10] * a51 + f[11] * a52) + g[G_H5])
+        f[12] = max(gap6, gap5)
 
 
 # ----------------------------------------------------------------- the packed hot path
@@ -756,3 +764,43 @@ def hil_wrench(twist, has_twist, p_K6_K5, c, wk):
     if not math.isfinite(w_K5.sum()):
         raise SolverError("wrench: a non-finite result (coal's contact geometry failed at this pose)")
     return w_K5
+
+
+@njit(cache=True)
+def _apart(c, wk):
+    """True where the facets need no coal at the scratch's pose: they are off, or every pair's
+    distance bound is positive (then each contact row is set to MODE_NONE)."""
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    if c[1, 8] < 0.5:
+        return True
+    rows, contacts = scratch(wk, n_l, n_f)[3], scratch(wk, n_l, n_f)[5]
+    for k in range(n_f):
+        if not rows[k, 12] > 0.0:
+            return False
+    for k in range(n_f):
+        contacts[k, C_MODE] = MODE_NONE
+    return True
+
+
+@njit(cache=True)
+def hil_wrench_apart(R_K6_K5, p_K6_K5, twist, has_twist, c, wk, use_separations):
+    """:func:`prepare_pose` then, where no facet pair needs coal (:func:`_apart`), :func:`hil_wrench`
+    in the same call: (0, -) for a non-finite pose or twist, (1, wrench) done, (2, -) coal is
+    needed (the pose is prepared: ask coal, then :func:`hil_wrench`)."""
+    if not prepare_pose(R_K6_K5, p_K6_K5, twist, c, wk, use_separations):
+        return 0, np.zeros(6)
+    if not _apart(c, wk):
+        return 2, np.zeros(6)
+    return 1, hil_wrench(twist, has_twist, p_K6_K5, c, wk)
+
+
+@njit(cache=True)
+def assemble_apart(qin, v, load, tangent, c, wk, use_separations):
+    """:func:`prepare_q` then, where no facet pair needs coal (:func:`_apart`), :func:`assemble` in
+    the same call: (True, tau, K, w, scale, J); (False, ...) where coal is needed (the pose is
+    prepared: ask coal, then :func:`assemble`)."""
+    prepare_q(qin, c, wk, use_separations)
+    if not _apart(c, wk):
+        return False, np.zeros(6), np.zeros((6, 6)), np.zeros(6), 0.0, np.zeros((6, 6))
+    tau, K, w, scale, J = assemble(v, load, tangent, c, wk)
+    return True, tau, K, w, scale, J

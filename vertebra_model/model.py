@@ -288,9 +288,12 @@ class Segment:
     def _forces(self, q, v, tangent, load, precise=True):
         """Joint pose and facet poses (compiled), coal contacts, then the compiled assembly
         (kernels.tissue_forces): (tau, K, point-force wrench, force scale, J)."""
-        kernels.prepare_q(q, self._const, self._work, self.separation_bounds)
-        self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
         load_row = self._no_load if load is None else (load if isinstance(load, np.ndarray) else load.row)
+        apart, tau, K, w, scale, J = kernels.assemble_apart(q, v, load_row, tangent, self._const, self._work,
+                                                            self.separation_bounds)
+        if apart:
+            return tau, K, w, scale, J
+        self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
         return kernels.assemble(v, load_row, tangent, self._const, self._work)
 
     def _coal_contacts(self, R, t, R5s, p5s, gaps, precise):
@@ -332,11 +335,13 @@ class Segment:
     def _remember_separation(self, k: int, pair: FacetPair, R5: np.ndarray, p5: np.ndarray) -> None:
         """Keep the distance bound coal found for a pair it found apart, with the C5 facet's pose."""
         res = pair.result
-        if not res.isCollision() and res.distance_lower_bound > 0.0:
-            sep = self._sep[k]
-            sep[0] = res.distance_lower_bound
-            sep[1:10] = R5.ravel()
-            sep[10:13] = p5
+        if not res.isCollision():
+            d = res.distance_lower_bound
+            if d > 0.0:
+                sep = self._sep[k]
+                sep[0] = d
+                sep[1:10] = R5.ravel()
+                sep[10:13] = p5
 
     def facet_contacts(self, ev: Evaluation) -> list[tuple[str, ContactGeometry | None, float]]:
         """Full contact geometry (state, point, depth) of each facet at an evaluation."""
@@ -353,7 +358,11 @@ class Segment:
         non-finite pose or twist, SolverError where the result is not finite (coal failed).
         """
         tw = self._zero6 if twist is None else twist
-        if not kernels.prepare_pose(R_K6_K5, p_K6_K5, tw, self._const, self._work, self.separation_bounds):
+        status, w = kernels.hil_wrench_apart(R_K6_K5, p_K6_K5, tw, twist is not None, self._const, self._work,
+                                             self.separation_bounds)
+        if status == 1:
+            return w
+        if status == 0:
             raise InputError(f"wrench: non-finite pose or twist (p = {p_K6_K5}, twist = {twist})")
         self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
         return kernels.hil_wrench(tw, twist is not None, p_K6_K5, self._const, self._work)

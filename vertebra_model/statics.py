@@ -39,6 +39,12 @@ def _scaled(r: np.ndarray) -> np.ndarray:
     return r / _SCALE
 
 
+def _merit(r: np.ndarray) -> float:
+    """|_scaled(r)|^2 in plain floats (the Newton's merit; a NumPy call per term costs more)."""
+    f0, f1, f2, m0, m1, m2 = r.tolist()
+    return f0 * f0 + f1 * f1 + f2 * f2 + (m0 * m0 + m1 * m1 + m2 * m2) / (L_CHAR * L_CHAR)
+
+
 def relative_residual(ev: Evaluation) -> float:
     """|r| relative to the forces in play: sum of element and load magnitudes (N, Nm/L)."""
     return float(np.linalg.norm(_scaled(ev.tau)) / max(ev.force_scale, 1e-12))
@@ -74,13 +80,12 @@ def out_of_range(q: np.ndarray) -> str | None:
     return None
 
 
-_LIMITS = np.array([MAX_TRANSLATION_M] * 3 + [MAX_ROTATION_RAD] * 3)
-
-
 def _check_range(q: np.ndarray, load: ExternalLoad) -> None:
     """Raise :class:`SolverError` if q is outside the model's range (the load cannot be carried)."""
-    if (np.abs(q) <= _LIMITS).all():       # inside (NaN compares False: the checks below)
-        return
+    x0, x1, x2, a0, a1, a2 = q.tolist()
+    if (max(abs(x0), abs(x1), abs(x2)) <= MAX_TRANSLATION_M
+            and max(abs(a0), abs(a1), abs(a2)) <= MAX_ROTATION_RAD):
+        return                             # inside (NaN compares False: the checks below)
     if not np.all(np.isfinite(q)):
         raise SolverError(f"solver produced a non-finite pose for load F={load.force} N, M={load.moment} Nm")
     why = out_of_range(q)
@@ -132,8 +137,7 @@ def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
     """
     q = np.asarray(q0, dtype=float).copy()
     r, K, scale, extra = residual(q)
-    s = _scaled(r)
-    merit = float(s @ s)
+    merit = _merit(r)
     converged, it = False, 0
     best = (merit, q, r, scale, extra)
     for it in range(max_iter + 1):
@@ -155,8 +159,7 @@ def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
                 alpha *= 0.5
                 continue
             r_t, K_t, scale_t, extra_t = residual(q_try)
-            s = _scaled(r_t)
-            merit_t = float(s @ s)
+            merit_t = _merit(r_t)
             if merit_t <= (1.0 - ARMIJO * alpha) * merit or alpha < MIN_STEP:
                 break
             alpha *= 0.5
@@ -197,7 +200,7 @@ def solve_equilibrium(segment: Segment, load: ExternalLoad, q0: np.ndarray | Non
     increments, halving a failed increment, up to ``max_load_steps`` steps.
     """
     for name, x in (("force", load.force), ("moment", load.moment)):
-        if not np.all(np.isfinite(x)):
+        if not all(map(math.isfinite, x.tolist())):
             raise SolverError(f"load {name} {x} is not finite")
     q = np.zeros(6) if q0 is None else np.asarray(q0, dtype=float).copy()
     q_start = q.copy()
