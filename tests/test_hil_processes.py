@@ -58,6 +58,8 @@ def test_killing_the_rig_ends_in_the_safe_state_with_the_recording_complete(tmp_
     status = next(v for k, v in r.messages.items() if k.endswith("/controller/status"))
     assert len(sensors) > 1000 and not r.skipped      # every recorded message decodes
     assert status[-1]["fault"][0] == 1.0             # the controller's last word: its safe hold
+    ctrl_report = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
+    assert ctrl_report["max_put_ms"] > 0.0 and ctrl_report["max_handle_ms"] > 0.0   # its longest put, handling
 
 
 def _wait_until_running(folder, sup, timeout_s=120.0):

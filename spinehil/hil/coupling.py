@@ -27,9 +27,8 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from platform_ctrl import kinetostatics as ks
 from spinehil.core.errors import InputError
-from spinehil.core.spatial import cross, so3_exp, so3_log
+from spinehil.core.spatial import bryant_matrix, cross, so3_exp, so3_log
 
 # Coupling stiffness K_c: N/m x3, Nm/rad x3; stable with margin on the simulated rig
 # (docs/hil.md, Stability margin).
@@ -102,14 +101,32 @@ def coupling_damper(K_t: np.ndarray, K_c: np.ndarray, m: np.ndarray, zeta: float
     [kg, kg m^2]: D = 2 zeta M^1/2 sqrt(M^-1/2 K_s M^-1/2) M^1/2, so each mode of the
     platform on the rendered tissues is damped at zeta, a stiff one (facets engaged)
     as much as K_c allows and a free one (a joint's neutral zone) hardly at all
-    (docs/hil.md, "The damper's size")."""
+    (docs/hil.md, "The damper's size"). Compiled: it runs every TANGENT_EVERY cycles."""
+    return _damper(np.ascontiguousarray(K_t, dtype=np.float64), np.asarray(K_c, dtype=np.float64),
+                   np.asarray(m, dtype=np.float64), float(zeta))
+
+
+@njit(cache=True)
+def _damper(K_t, K_c, m, zeta):
     sm = np.sqrt(m)
     lam, V = np.linalg.eigh(0.5 * (K_t + K_t.T) / np.outer(sm, sm))   # mass-normalised
     Kt = (V * np.maximum(lam, 0.0)) @ V.T                              # its stiff directions
     kc = np.diag(K_c / m)
     Ks = Kt @ np.linalg.solve(Kt + kc, kc)                             # Kt + kc: positive definite
     lam, V = np.linalg.eigh(0.5 * (Ks + Ks.T))
-    return 2 * zeta * sm[:, None] * ((V * np.sqrt(np.maximum(lam, 0.0))) @ V.T) * sm[None, :]
+    return 2 * zeta * sm.reshape(-1, 1) * ((V * np.sqrt(np.maximum(lam, 0.0))) @ V.T) * sm.reshape(1, -1)
+
+
+@njit(cache=True)
+def _displacement(pose, p_EE0):
+    """The measured TCP pose [m, rad: x, y, z, Bryant angles] as (R, p [m]) and as the
+    displacement x = [p - p_EE0, rotation vector of R] from the neutral TCP (compiled: every cycle)."""
+    R = bryant_matrix(pose[3:])
+    pos = pose[:3].copy()
+    x = np.empty(6)
+    x[:3] = pos - p_EE0
+    x[3:] = so3_log(R)
+    return R, pos, x
 
 
 @dataclass
@@ -260,8 +277,7 @@ def step(p: Params, state: State, pose: np.ndarray, twist: np.ndarray, t_sample:
     s.__dict__.update(state.__dict__)
     if s.K_t is not None:
         s.K_t = s.K_t.copy()                    # refreshed in place below
-    R, pos = ks.pose_matrix(pose)
-    x = np.concatenate([pos - p.p_EE0, so3_log(np.ascontiguousarray(R))])
+    R, pos, x = _displacement(np.asarray(pose, dtype=np.float64), p.p_EE0)
     art = p.share_centre is not None
     x_q = x[3:] if art else x                  # the measured pose in the coordinates q
     K_c = p.K_c[3:] if art else p.K_c
@@ -299,7 +315,7 @@ def step(p: Params, state: State, pose: np.ndarray, twist: np.ndarray, t_sample:
         return W, g + K_c * (x_q - q) + share - P * (q - q_prev)
 
     if (s.W_at is not None and s.W_at[0] is s.q and s.W_at[2] is s.centre_f
-            and np.array_equal(s.W_at[1], load)):
+            and s.W_at[1] == load.tolist()):
         # W(x_v) is known from the last accepted step (same x_v, same load, same
         # centre): one wrench evaluation fewer per cycle
         W = s.W_v
@@ -352,7 +368,7 @@ def step(p: Params, state: State, pose: np.ndarray, twist: np.ndarray, t_sample:
         S = -wrench(x)
         s.share = s.share + a * (S - s.share)
     s.W_v = W
-    s.W_at = (s.q, load.copy(), s.centre_f)
+    s.W_at = (s.q, load.tolist(), s.centre_f)
     a = dt / (1.0 / (2 * math.pi * DAMPER_CUTOFF_HZ) + dt)
     s.twist_f = s.twist_f + a * (np.asarray(twist, float) - s.twist_f)
     if s.D_stale:

@@ -116,6 +116,8 @@ class Loop:
         self.wake = set(wake)
         self.superseded = 0
         self.max_gap = 0.0
+        self.max_put = 0.0             # the longest put [s] (a blocked one: congestion downstream)
+        self.max_handle = 0.0          # the longest a node took over one message [s]
         self.t_prev = None
 
     def _sub_key(self, stream: str) -> str:
@@ -128,7 +130,9 @@ class Loop:
         for stream, payload in msgs:
             pub = self.pubs.get(stream)
             if pub is not None:
+                t = time.perf_counter()
                 pub.put(payload)
+                self.max_put = max(self.max_put, time.perf_counter() - t)
 
     def heartbeat(self, t: float) -> None:
         """Publish the heartbeat when it is due, every HEARTBEAT_S on average (a late one does not
@@ -160,7 +164,10 @@ class Loop:
             chosen, older = self.inbox.newest(batch, st)
             self.superseded += older
             if chosen is not None:
-                self.publish(self.handlers[st](chosen, self.now()))
+                t = time.perf_counter()
+                out = self.handlers[st](chosen, self.now())
+                self.max_handle = max(self.max_handle, time.perf_counter() - t)
+                self.publish(out)
                 woke = woke or st in self.wake
         return woke
 
@@ -522,7 +529,8 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
     loop.run(tick, part.period or IDLE_PERIOD_S, a.duration, watchdog=getattr(node, "watchdog_tick", False))
     report = {"node": a.node, "ticks": loop.ticks, "wakes": loop.wakes, "overruns": loop.overruns,
               "superseded": loop.superseded,
-              "max_tick_gap_ms": round(loop.max_gap * 1e3, 2),
+              "max_tick_gap_ms": round(loop.max_gap * 1e3, 2), "max_put_ms": round(loop.max_put * 1e3, 2),
+              "max_handle_ms": round(loop.max_handle * 1e3, 2),
               "accepted": node.inbox.accepted, "rejected": node.inbox.rejected,
               "reasons": node.inbox.reasons, **loop.counts(), "rt_priority": rt}
     if a.node == "controller":
