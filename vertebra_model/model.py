@@ -335,13 +335,11 @@ class Segment:
     def _remember_separation(self, k: int, pair: FacetPair, R5: np.ndarray, p5: np.ndarray) -> None:
         """Keep the distance bound coal found for a pair it found apart, with the C5 facet's pose."""
         res = pair.result
-        if not res.isCollision():
-            d = res.distance_lower_bound
-            if d > 0.0:
-                sep = self._sep[k]
-                sep[0] = d
-                sep[1:10] = R5.ravel()
-                sep[10:13] = p5
+        if not res.isCollision() and res.distance_lower_bound > 0.0:
+            sep = self._sep[k]
+            sep[0] = res.distance_lower_bound
+            sep[1:10] = R5.ravel()
+            sep[10:13] = p5
 
     def facet_contacts(self, ev: Evaluation) -> list[tuple[str, ContactGeometry | None, float]]:
         """Full contact geometry (state, point, depth) of each facet at an evaluation."""
