@@ -666,6 +666,57 @@ PUBLISHER = textwrap.dedent("""
 """)
 
 
+FLOODER = PUBLISHER.replace(
+    "    time.sleep(0.3)\n",
+    "        for _ in range(8):                     # and 8 kHz of forged valve commands\n"
+    "            v.put(forged)\n"
+    "    time.sleep(0.3)\n").replace(
+    "    t_give_up =",
+    "    v = s.declare_publisher('spinehil/st/valves', congestion_control=zenoh.CongestionControl.DROP)\n"
+    "    forged = bytearray(c.encode('valves', 0, 0.0, {'u': np.zeros(6)}))\n"
+    "    forged[-1] ^= 1                              # a wrong tag: recorded, then counted as forged\n"
+    "    forged = bytes(forged)\n"
+    "    t_give_up =")
+
+
+def test_a_flood_on_one_stream_does_not_push_another_out_of_the_recording(tmp_path):
+    """Each stream queues on its own: while the recorder's loop gets no CPU for 0.3 s, 8 kHz of
+    forged valve commands overflow the valves' queue of 500, but the 1 kHz sensors' 300 samples
+    wait in theirs and every one is recorded (with one queue for all, the flood pushed them out)."""
+    pytest.importorskip("zenoh")
+    from spinehil.hil.recorder import record
+    port, n = _free_port(), 1500
+    out = tmp_path / "flood.mcap"
+    stop = threading.Event()
+    rec = threading.Thread(target=record, args=("st", out, KEY), daemon=True,
+                           kwargs=dict(listen=[f"tcp/127.0.0.1:{port}"], connect=[], stop=stop.is_set, queue=500,
+                                       run_id=RUN))
+    rec.start()
+    pub = subprocess.Popen([sys.executable, "-c", FLOODER, f"tcp/127.0.0.1:{port}", KEY.decode(), RUN.hex(),
+                            str(n)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert pub.stdout.readline().strip() == "go"
+        time.sleep(0.3)
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(5.0)           # keep the interpreter in this thread: the recorder stalls
+        try:
+            t_stall = time.monotonic()
+            while time.monotonic() - t_stall < 0.3:
+                pass
+        finally:
+            sys.setswitchinterval(interval)
+        assert pub.wait(timeout=60) == 0
+    finally:
+        if pub.poll() is None:
+            pub.kill()
+        stop.set()
+        rec.join(timeout=30)
+    r = read_recording(out, KEY)
+    assert [m.seq for m in r.messages["spinehil/st/sensors"]] == list(range(n))
+    forged = r.skipped.get("spinehil/st/valves", 0)
+    assert 0 < forged < 8 * n                # counted as bad, and the flood lost some of its own
+
+
 def test_recorder_stays_a_bounded_queue_behind_when_it_stalls(tmp_path):
     """The recorder's Python loop gets no CPU for 1 s (this thread holds the interpreter) while a
     1 kHz stream goes on: with a queue of 50 samples it takes the newest 50 when it resumes, so

@@ -301,7 +301,11 @@ def _watch(procs, ctx: dict, proto, progress: bool, timeout_s: float, procs_logs
         elif progress:
             print(file=sys.stderr)
     finally:
-        s.close()
+        import zenoh
+        try:
+            s.close()
+        except zenoh.ZError as exc:     # its close timed out (a flood on the links): it only watched
+            print(f"launcher: the watching session did not close in time ({exc})", file=sys.stderr)
 
 
 def _stop(procs: dict) -> None:

@@ -66,7 +66,7 @@ HOLD_BIAS_MAX_V = 0.5      # [V] an offset beyond this is a fault of the command
 # clock jump, rig hold (docs/interfaces.md)
 SAFE_EVENTS = (1, 2, 3, 4, 6, 9)
 # The recorder's heartbeat may pause this long before the supervisor stops the run: it runs
-# niced so that the 1 kHz loop keeps the CPU, its bounded queue holds ~1.2 s of the streams and
+# niced so that the 1 kHz loop keeps the CPU, its bounded queues hold ~1 s of each stream and
 # loses nothing in a shorter pause, and a pause of its own moves nothing on the rig (on this
 # 2-core machine it paused 251 ms under load, docs/hil.md)
 RECORDER_HEARTBEAT_S = 1.0

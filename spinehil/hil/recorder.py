@@ -19,9 +19,10 @@ first incomplete record. :meth:`Recorder.close` writes the summary and footer.
 Lag: the recorder measures how far behind it is (:class:`LagMonitor`: receive wall
 time minus the sender's ``t_send_ns``, the backlog of its queue, sequence gaps) and
 writes it into the recording (``spinehil.recorder_lag`` metadata every second, a
-summary in ``spinehil.end``). The process's queue is bounded (:data:`QUEUE_SAMPLES`,
-oldest dropped first): when it cannot keep up it records the newest data and the
-recording counts what is missing, instead of falling seconds behind.
+summary in ``spinehil.end``). The process's queues, one per stream, are bounded
+(:data:`QUEUE_SAMPLES`, oldest dropped first): when it cannot keep up it records the
+newest data and the recording counts what is missing, instead of falling seconds behind,
+and a flood on one stream costs that stream alone.
 
 Authentication: :func:`read_recording` with the run key verifies every message (run id
 and tag) and drops, counting by reason, those that fail; without the key every
@@ -69,7 +70,7 @@ from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_
                                    Codec, Message, body_size, keys, layout, parse_run_id, schema, supervisor_watch_s)
 from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session
 
-# [s] the recorder's sleep between drains: its ring holds ~1.2 s of the streams, and each wake-up
+# [s] the recorder's sleep between drains: its queues hold ~1 s of each stream, and each wake-up
 # of a niced process costs the 1 kHz loops CPU on a 2-core machine (docs/hil.md, Stalls)
 POLL_S = 0.005
 
@@ -77,7 +78,8 @@ ENCODING = "spinehil-v1"                  # MCAP message encoding: spinehil.hil.
 SCHEMA_ENCODING = "spinehil-layout-json"  # MCAP schema encoding: JSON description of a layout
 PROFILE = "spinehil"
 FLUSH_INTERVAL_S = 0.05                   # wall time between flushes (issue: <= 100 ms)
-QUEUE_SAMPLES = 8192                      # the process's queue bound: ~1.2 s of a run's ~7 k messages/s
+QUEUE_SAMPLES = 1024                      # each stream's queue bound: ~1 s of a 1 kHz stream
+DRAIN_ROUND = 32                          # samples taken from each stream's queue in turn
 LAG_RECORD_PERIOD_S = 1.0                 # a spinehil.recorder_lag metadata record this often (wall time)
 UNKNOWN_RUN = "unknown"                   # metadata run_id of a recorder started without --run-id
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -273,6 +275,13 @@ class Heartbeat:
 def heartbeat_key(rig: str = "sim") -> str:
     """The key expression of the recorder's heartbeat: ``spinehil/<rig>/heartbeat/recorder``."""
     return keys(rig)["heartbeat"] + "/recorder"
+
+
+def stream_keys(rig: str = "sim") -> list[str]:
+    """The key expressions the recorder subscribes to, one queue each: the run's streams of
+    docs/interfaces.md, every process's heartbeat included."""
+    k = keys(rig)
+    return [k[s] for s in ("sensors", "valves", "pose", "wrench", "state", "status", "event")] + [f"{k['heartbeat']}/*"]
 
 
 def heartbeat_codec(key: bytes | None, run_id: bytes | None) -> Codec:
@@ -1085,14 +1094,16 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
            queue: int = QUEUE_SAMPLES, zenoh_mode: str = "peer", run_id: bytes | None = None,
            heartbeat_period: float = HEARTBEAT_S, lease_s: float = supervisor_watch_s(DEADLINE_S),
            loop_nice: int = 0) -> Path:
-    """Subscribe to ``spinehil/<rig>/**`` and record until ``stop()`` is true (or SIGTERM/SIGINT
-    when run as the process); publish the recorder's heartbeat (:class:`Heartbeat`) on
-    :func:`heartbeat_key` meanwhile.
+    """Subscribe to the run's streams (:func:`stream_keys`) and record until ``stop()`` is true
+    (or SIGTERM/SIGINT when run as the process); publish the recorder's heartbeat
+    (:class:`Heartbeat`) on :func:`heartbeat_key` meanwhile.
 
-    Samples queue in Zenoh's own ring buffer (``queue`` samples, no Python in the network
-    thread, so a busy interpreter does not stall the transport; when it is full the oldest
-    sample is dropped, so the recorder stays at most ``queue`` samples behind and the
-    sequence gaps count what it lost). The loop wakes every millisecond: it drains the queue,
+    Each stream's samples queue in a Zenoh ring buffer of its own (``queue`` samples, no
+    Python in the network thread, so a busy interpreter does not stall the transport; when it
+    is full the oldest sample is dropped, so the recorder stays at most ``queue`` samples of a
+    stream behind and the sequence gaps count what it lost), and the loop takes up to
+    :data:`DRAIN_ROUND` from each in turn: a flood on one stream drops that stream's samples,
+    not the others'. The loop wakes every millisecond: it drains the queues,
     stamps ``log_time`` when it takes a sample, measures the lag (:class:`LagMonitor`),
     flushes on time and beats. ``run_id``: the run's id (the metadata's ``run_id``, messages
     of another run counted bad, the heartbeat's run id); None: every run id is recorded and
@@ -1119,7 +1130,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
         alive = token_session(connect[:1], zenoh_mode, key, lease_s) if connect else None
         rec = Recorder(path, meta, key=key, run_id=run_id, flush_interval=flush_interval, fsync=fsync,
                        queue_bound=queue)
-        sub = sess.declare_subscriber(f"spinehil/{rig}/**", zenoh.handlers.RingChannel(queue))
+        subs = [sess.declare_subscriber(k, zenoh.handlers.RingChannel(queue)) for k in stream_keys(rig)]
         beat_pub = sess.declare_publisher(heartbeat_key(rig), congestion_control=zenoh.CongestionControl.DROP)
         token = (alive or sess).liveliness().declare_token(f"{keys(rig)['alive']}/recorder")
         if loop_nice:
@@ -1133,17 +1144,22 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
             t_end = time.monotonic() + budget
             n, empty = 0, False
             while True:
-                sample = sub.try_recv()
-                if sample is None:
+                took = 0
+                for sub in subs:
+                    for _ in range(DRAIN_ROUND):
+                        sample = sub.try_recv()
+                        if sample is None:
+                            break
+                        rec.write(str(sample.key_expr), bytes(sample.payload), time.time_ns())
+                        took += 1
+                n += took
+                if not took:
                     empty = True
                     break
-                rec.write(str(sample.key_expr), bytes(sample.payload), time.time_ns())
-                n += 1
-                if n % 32 == 0:
-                    now = time.monotonic()
-                    beat(now)
-                    if now > t_end:
-                        break       # a backlog: let the flush and the heartbeat run on time
+                now = time.monotonic()
+                beat(now)
+                if now > t_end:
+                    break           # a backlog: let the flush and the heartbeat run on time
             rec.lag.drained(n, empty)
         print(f"recording {path}", flush=True)
         try:
@@ -1159,7 +1175,8 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
         finally:
             drain(float("inf"))
             rec.close()
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
             beat_pub.undeclare()
             token.undeclare()
             if alive is not None:
@@ -1215,7 +1232,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lower the priority of the recorder's Python loop (drain and write) by this nice "
                         "increment, 0-19, and not that of Zenoh's threads (default 0)")
     r.add_argument("--queue", type=int, default=QUEUE_SAMPLES,
-                   help="samples the recorder may fall behind; beyond, the oldest are dropped (and counted)")
+                   help="samples of each stream the recorder may fall behind; beyond, the oldest are dropped "
+                        "(and counted)")
     for name, hlp in (("info", "summary of a recording"), ("csv", "export channel CSV files"),
                       ("foxglove", "JSON-encoded MCAP copy for Foxglove"),
                       ("repair", "complete copy (footer, indexes) of a recording cut off by a kill")):
