@@ -679,20 +679,18 @@ FLOODER = PUBLISHER.replace(
     "    t_give_up =")
 
 
-def test_a_flood_on_one_stream_does_not_push_another_out_of_the_recording(tmp_path):
-    """Each stream queues on its own: while the recorder's loop gets no CPU for 0.3 s, 8 kHz of
-    forged valve commands overflow the valves' queue of 500, but the 1 kHz sensors' 300 samples
-    wait in theirs and every one is recorded (with one queue for all, the flood pushed them out)."""
-    pytest.importorskip("zenoh")
+def _record_through_a_stall(out, script, n, queue, stall_s):
+    """Record ``script`` (a publisher of n 1 kHz sensor samples, PUBLISHER or FLOODER) with a
+    recorder of ``queue`` samples per stream whose Python loop gets no CPU for ``stall_s`` [s]
+    (this thread holds the interpreter) 0.3 s after the publisher starts; the recording."""
     from spinehil.hil.recorder import record
-    port, n = _free_port(), 1500
-    out = tmp_path / "flood.mcap"
+    port = _free_port()
     stop = threading.Event()
     rec = threading.Thread(target=record, args=("st", out, KEY), daemon=True,
-                           kwargs=dict(listen=[f"tcp/127.0.0.1:{port}"], connect=[], stop=stop.is_set, queue=500,
+                           kwargs=dict(listen=[f"tcp/127.0.0.1:{port}"], connect=[], stop=stop.is_set, queue=queue,
                                        run_id=RUN))
     rec.start()
-    pub = subprocess.Popen([sys.executable, "-c", FLOODER, f"tcp/127.0.0.1:{port}", KEY.decode(), RUN.hex(),
+    pub = subprocess.Popen([sys.executable, "-c", script, f"tcp/127.0.0.1:{port}", KEY.decode(), RUN.hex(),
                             str(n)], stdout=subprocess.PIPE, text=True, cwd=REPO)
     try:
         assert pub.stdout.readline().strip() == "go"
@@ -701,7 +699,7 @@ def test_a_flood_on_one_stream_does_not_push_another_out_of_the_recording(tmp_pa
         sys.setswitchinterval(5.0)           # keep the interpreter in this thread: the recorder stalls
         try:
             t_stall = time.monotonic()
-            while time.monotonic() - t_stall < 0.3:
+            while time.monotonic() - t_stall < stall_s:
                 pass
         finally:
             sys.setswitchinterval(interval)
@@ -711,7 +709,16 @@ def test_a_flood_on_one_stream_does_not_push_another_out_of_the_recording(tmp_pa
             pub.kill()
         stop.set()
         rec.join(timeout=30)
-    r = read_recording(out, KEY)
+    return read_recording(out, KEY)
+
+
+def test_a_flood_on_one_stream_does_not_push_another_out_of_the_recording(tmp_path):
+    """Each stream queues on its own: while the recorder's loop gets no CPU for 0.3 s, 8 kHz of
+    forged valve commands overflow the valves' queue of 500, but the 1 kHz sensors' 300 samples
+    wait in theirs and every one is recorded (with one queue for all, the flood pushed them out)."""
+    pytest.importorskip("zenoh")
+    n = 1500
+    r = _record_through_a_stall(tmp_path / "flood.mcap", FLOODER, n, queue=500, stall_s=0.3)
     assert [m.seq for m in r.messages["spinehil/st/sensors"]] == list(range(n))
     forged = r.skipped.get("spinehil/st/valves", 0)
     assert 0 < forged < 8 * n                # counted as bad, and the flood lost some of its own
@@ -723,34 +730,8 @@ def test_recorder_stays_a_bounded_queue_behind_when_it_stalls(tmp_path):
     it never falls the second behind (max lag well under the stall), and the recording counts
     exactly the samples it lost and says how long its loop stalled."""
     pytest.importorskip("zenoh")
-    from spinehil.hil.recorder import record
-    port, n = _free_port(), 2000
-    out = tmp_path / "stall.mcap"
-    stop = threading.Event()
-    rec = threading.Thread(target=record, args=("st", out, KEY), daemon=True,
-                           kwargs=dict(listen=[f"tcp/127.0.0.1:{port}"], connect=[], stop=stop.is_set, queue=50,
-                                       run_id=RUN))
-    rec.start()
-    pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, f"tcp/127.0.0.1:{port}", KEY.decode(), RUN.hex(),
-                            str(n)], stdout=subprocess.PIPE, text=True, cwd=REPO)
-    try:
-        assert pub.stdout.readline().strip() == "go"
-        time.sleep(0.3)
-        interval = sys.getswitchinterval()
-        sys.setswitchinterval(5.0)           # keep the interpreter in this thread: the recorder stalls
-        try:
-            t_stall = time.monotonic()
-            while time.monotonic() - t_stall < 1.0:
-                pass
-        finally:
-            sys.setswitchinterval(interval)
-        assert pub.wait(timeout=60) == 0
-    finally:
-        if pub.poll() is None:
-            pub.kill()
-        stop.set()
-        rec.join(timeout=30)
-    r = read_recording(out, KEY)
+    n = 2000
+    r = _record_through_a_stall(tmp_path / "stall.mcap", PUBLISHER, n, queue=50, stall_s=1.0)
     seqs = [m.seq for m in r.messages["spinehil/st/sensors"]]
     lag = r.lag
     assert seqs == sorted(set(seqs)) and seqs[-1] == n - 1
