@@ -773,7 +773,8 @@ def _apart(c, wk):
     n_l, n_f = int(c[0, 0]), int(c[0, 1])
     if c[1, 8] < 0.5:
         return True
-    rows, contacts = scratch(wk, n_l, n_f)[3], scratch(wk, n_l, n_f)[5]
+    views = scratch(wk, n_l, n_f)
+    rows, contacts = views[3], views[5]
     for k in range(n_f):
         if not rows[k, 12] > 0.0:
             return False

@@ -172,7 +172,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         if n == "recorder":
             args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
                     "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001",
-                    "--lease-ms", str(1e3 * supervisor_watch_s(1e-3 * deadline_ms)), "--loop-nice", str(0 if rt_priority else RECORDER_LOOP_NICE)]
+                    "--lease-ms", str(1e3 * supervisor_watch_s(1e-3 * deadline_ms)),
+                    "--loop-nice", str(0 if rt_priority else RECORDER_LOOP_NICE)]
         elif n == "rig":
             args = ["-m", "spinehil.hil.realtime", "rig", *common, *timing, "--mode", mode, "--effects", effects,
                     "--implant", implant, "--protocol", protocol_name, *rt[n]]

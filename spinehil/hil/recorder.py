@@ -67,7 +67,8 @@ from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_text
 from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
-                                   Codec, Message, body_size, keys, layout, parse_run_id, schema, supervisor_watch_s)
+                                   PUBLISHERS, Codec, Message, body_size, keys, layout, parse_run_id, schema,
+                                   supervisor_watch_s)
 from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session
 
 # [s] the recorder's sleep between drains: its queues hold ~1 s of each stream, and each wake-up
@@ -279,9 +280,10 @@ def heartbeat_key(rig: str = "sim") -> str:
 
 def stream_keys(rig: str = "sim") -> list[str]:
     """The key expressions the recorder subscribes to, one queue each: the run's streams of
-    docs/interfaces.md, every process's heartbeat included."""
+    docs/interfaces.md (:data:`~spinehil.hil.messages.PUBLISHERS`), every process's heartbeat
+    included."""
     k = keys(rig)
-    return [k[s] for s in ("sensors", "valves", "pose", "wrench", "state", "status", "event")] + [f"{k['heartbeat']}/*"]
+    return [f"{k[s]}/*" if s == "heartbeat" else k[s] for s in PUBLISHERS]
 
 
 def heartbeat_codec(key: bytes | None, run_id: bytes | None) -> Codec:
@@ -1103,7 +1105,7 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
     is full the oldest sample is dropped, so the recorder stays at most ``queue`` samples of a
     stream behind and the sequence gaps count what it lost), and the loop takes up to
     :data:`DRAIN_ROUND` from each in turn: a flood on one stream drops that stream's samples,
-    not the others'. The loop wakes every millisecond: it drains the queues,
+    not the others'. The loop wakes every :data:`POLL_S`: it drains the queues,
     stamps ``log_time`` when it takes a sample, measures the lag (:class:`LagMonitor`),
     flushes on time and beats. ``run_id``: the run's id (the metadata's ``run_id``, messages
     of another run counted bad, the heartbeat's run id); None: every run id is recorded and
