@@ -228,7 +228,7 @@ class ExtremeTap:
         from vertebra_model.parameters import load_params
         sp = load_params(params) if params is not None and not hasattr(params, "ligaments") else params
         tissues, intact = Segment(sp, disc=False), Segment(sp)
-        pred_implant = implant_of(name=name)
+        pred_implant = implant_of(name=name, params=sp)
         q_s = None
         st = getattr(pred_implant, "initial_state", None)
         unl = implanted_equilibrium(tissues, pred_implant, (np.zeros(3), np.zeros(3)), state=st)
@@ -325,18 +325,18 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     ``rig_sensor_error``); ``watch(lockstep)``: called after every tick."""
     from platform_ctrl.plant import Effects
     from spinehil.core.progress import bar
-    from spinehil.hil.assembly import build, tissue_params
+    from spinehil.hil.assembly import build
     from spinehil.hil.lockstep import Lockstep
-    from spinehil.hil.specimens import implant_name, implant_of
+    from spinehil.hil.specimens import implant_name, implant_of, tissue_params
 
     proto = retimed(protocol_name, freq_hz, cycles)
     if proto.mode != "implant":
         raise InputError(f"protocol {proto.name}: a {proto.mode}-mode protocol, not an implant one")
     name = implant_name(proto, implant)
-    rig_implant = implant_of(name=name)
     hil_options = dict(hil_options or {})
     if hil_options.get("params") is None:
         hil_options["params"] = tissue_params(proto)    # the tissues the protocol names (predictions too)
+    rig_implant = implant_of(name=name, params=hil_options["params"])    # implanted at their unloaded pose
     ls = Lockstep(build("implant", proto, implant=rig_implant, effects=Effects.parse(effects), seed=seed,
                         **hil_options))
     tap = ExtremeTap(proto, ls)

@@ -214,9 +214,10 @@ def test_processes_in_client_mode_run_through_a_router(tmp_path):
 
 
 @pytest.mark.slow          # one cycle per axis in the default suite: tests/test_short_runs.py
-@pytest.mark.xfail(strict=False, reason="over Zenoh on this shared 2-core machine some runs end in the "
-                   "controller's safe state mid-protocol (target Fx 213 N beyond the 200 N specimen limit; "
-                   "a clean clone's .ci/run, 2026-12-17): the articulating coupling's margin over real-time delays")
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="over Zenoh on this shared 2-core machine the "
+                   "run ends in the controller's safe state: TCP phiy -10.0 deg beyond the 10 deg specimen limit "
+                   "3.5 s into the protocol at the 100 ms deadline (2026-12-18; lockstep stays within 1.4 deg of "
+                   "the statics): the articulating coupling's margin over real-time delays")
 def test_the_ball_and_socket_implant_test_runs_over_zenoh(tmp_path):
     """implant mode with the articulating coupling as processes (rig, controller, model,
     supervisor, recorder): the whole ball-and-socket protocol without a safe state. It

@@ -222,6 +222,22 @@ def test_ball_socket_friction_sticks_and_reverses_along_a_path(ref):
 
 # ------------------------------------------------------------------ equilibria and load sharing
 
+
+@pytest.mark.parametrize("params", [None, "de_jager_1996"])
+@pytest.mark.parametrize("name", ["elastomeric", "ball_socket"])
+def test_the_rigs_implant_is_unloaded_at_the_neutral_tcp(name, params):
+    """The simulated rig's implant (spinehil.hil.specimens.implant_of) is implanted at the
+    unloaded pose of the intact segment whose tissues the model renders around it, where rig
+    and model place K5: with nothing applied it carries nothing. Referred to another set's
+    pose, the ball started 0.3 mm off in a 10 kN/mm lining (a 200 N target at the first cycle)."""
+    from platform_ctrl.geometry import load_platform
+    from spinehil.hil.nodes import reference_K5
+    from spinehil.hil.specimens import ImplantSpecimen, implant_of
+    g = load_platform()
+    spec = ImplantSpecimen(implant_of(name=name, params=params), g, T_0K5=reference_K5(g, params))
+    w = spec.update(np.eye(3), g.p_EE0.copy(), np.zeros(6))       # the static wrench at the neutral TCP
+    assert np.abs(w[:3]).max() < 1e-6 and np.abs(w[3:]).max() < 1e-8, w
+
 @pytest.mark.parametrize("make", [ElastomericDisc, BallSocketImplant])
 def test_implanted_equilibrium_balances(no_disc, make):
     imp = make()
@@ -392,7 +408,7 @@ def test_max_error_table_is_per_motion_and_frequency():
     assert both["flexion"] == {"0.5": 0.3, "0.1": 0.02}
 
 
-@pytest.mark.xfail(strict=False, reason="measured 1.09 deg in flexion (0.92 with the thesis parameter set "
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="measured 1.09 deg in flexion (0.92 with the thesis parameter set "
                                         "de_jager_1996), 0.03-0.13 in extension, against 0.3 deg")
 def test_one_half_hertz_flexion_cycle_is_rendered_within_target(tmp_path):
     """The elastomeric disc under one 0.5 Hz +-3 Nm flexion/extension cycle (50-150 N), every
@@ -428,7 +444,7 @@ def _render_case(case, missed):
     marks = [pytest.mark.slow]
     if missed:
         target = RENDER_TARGET_DEG[f"{case[1]:g}"]
-        marks.append(pytest.mark.xfail(strict=False, reason=f"measured {missed} against {target} deg"))
+        marks.append(pytest.mark.xfail(strict=False, raises=AssertionError, reason=f"measured {missed} against {target} deg"))
     return pytest.param(*case, marks=marks, id=f"{case[0]}-{case[1]:g}Hz")
 
 

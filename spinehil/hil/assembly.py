@@ -24,7 +24,7 @@ from typing import Callable, Iterable
 from spinehil.core.errors import InputError
 from spinehil.hil.messages import MODES, NO_RUN, Codec, supervisor_watch_s
 from spinehil.hil.nodes import DEADLINE_S, HEARTBEAT_BACKSTOP_S, ControllerNode, ModelNode, ReplayRigNode, RigNode, SupervisorNode
-from spinehil.hil.specimens import ImplantSpecimen, free_slot, implant_of, share_axes_of, specimen_of
+from spinehil.hil.specimens import ImplantSpecimen, free_slot, implant_of, share_axes_of, specimen_of, tissue_params
 
 ROLES = ("supervisor", "rig", "controller", "model")   # also the order a lockstep tick runs them in
 
@@ -130,7 +130,7 @@ def build(mode: str | None, protocol=None, *, facets: str = "cylinder", controll
         T_0K5 = reference_K5(g, params)          # the slot and the model at these tissues' unloaded pose
     effects = Effects() if effects is None else effects
     if mode == "implant" and ("rig" in want or "model" in want):
-        implant = implant_of(protocol, implant) if implant is None or isinstance(implant, str) else implant
+        implant = implant_of(protocol, implant, params) if implant is None or isinstance(implant, str) else implant
     makers = {"supervisor": lambda: _supervisor(protocol, codec, mode, deadline_s),
               "rig": lambda: _rig(g, codec, mode, protocol, specimen, implant, effects, seed, replay, deadline_s,
                                   rig_truth, rig_sensor_error, T_0K5),
@@ -186,12 +186,6 @@ def _controller(g, codec: Codec, protocol, controller: str, effects, models, dea
     deadlines = {"sensors": deadline_s, "wrench": deadline_s, "state": deadline_s}
     return lambda: ControllerNode(g, models, codec, controller, limits=limits, deadlines=deadlines,
                                   expect_noise=effects.sensors, calibration=calibration, protocol=protocol)
-
-
-def tissue_params(protocol):
-    """The vertebra parameter set an implant protocol names for the tissues the model renders
-    around the implant (``[specimen] params``), else None (the default set)."""
-    return getattr(getattr(protocol, "specimen", None), "params", None)
 
 
 def _model(g, codec: Codec, mode: str, facets: str, implant, takeover: bool, params=None, T_0K5=None):

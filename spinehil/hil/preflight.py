@@ -57,14 +57,17 @@ def predicted_motion(protocol, mode: str | None = None, implant=None, facets: st
     Raises :class:`ParameterError` naming the load when the specimen's model finds no
     equilibrium under it (a load beyond what the model can carry)."""
     from platform_ctrl.geometry import load_platform
-    from spinehil.hil.specimens import implant_of, reference_K5
+    from spinehil.hil.specimens import implant_of, reference_K5, tissue_params
     mode = mode or protocol.mode
     g = load_platform()
     loads = extreme_loads(protocol)
     motion = np.zeros_like(loads)
     if mode in ("virtual", "implant"):
         from vertebra_model.model import Segment
-        R_0K5, p_0K5 = reference_K5(g)
+        from vertebra_model.parameters import load_params
+        params = tissue_params(protocol) if mode == "implant" else None    # as assembly.build
+        sp = None if params is None else load_params(params)
+        R_0K5, p_0K5 = reference_K5(g, sp)
         if mode == "virtual":
             from vertebra_model.statics import solve_equilibrium
             seg = Segment(facets=facets)
@@ -74,7 +77,7 @@ def predicted_motion(protocol, mode: str | None = None, implant=None, facets: st
                 return seg.pose_from_q(eq.q), eq.q
         else:
             from vertebra_model.implants import implanted_equilibrium
-            seg = Segment(facets=facets, disc=False)
+            seg = Segment(sp, facets=facets, disc=False)
             imp = implant if implant is not None and not isinstance(implant, str) else implant_of(protocol, implant)
 
             def pose(w, q0):

@@ -53,10 +53,30 @@ def implant_name(protocol=None, name: str | None = None) -> str:
     return name
 
 
-def implant_of(protocol=None, name: str | None = None):
-    """The model implant itself (default parameters) for :func:`implant_name`."""
-    from vertebra_model.implants import BallSocketImplant, ElastomericDisc
-    return ElastomericDisc() if implant_name(protocol, name) == "elastomeric" else BallSocketImplant()
+def tissue_params(protocol):
+    """The vertebra parameter set an implant protocol names for the tissues the model renders
+    around the implant (``[specimen] params``), else None (the default set)."""
+    return getattr(getattr(protocol, "specimen", None), "params", None)
+
+
+def implant_of(protocol=None, name: str | None = None, params=None):
+    """The model implant itself (its own default parameters) for :func:`implant_name`, implanted
+    at the unloaded pose of the intact segment whose tissues surround it: the vertebra
+    parameter set ``params`` (a name, TOML path or SegmentParams), else the protocol's
+    (:func:`tissue_params`), else the default set. That pose is where the rig and the model
+    place K5 (:func:`~spinehil.hil.nodes.reference_K5`), so the implant is unloaded in the slot
+    at the neutral TCP; an implant referred to another set's pose starts loaded (0.3 mm and
+    0.12 deg off between the thesis set and the default one: a 200 N start on the ball)."""
+    from vertebra_model.implants import BallSocketImplant, ElastomericDisc, intact_reference_pose
+    from vertebra_model.model import Segment
+    from vertebra_model.parameters import load_params
+    params = tissue_params(protocol) if params is None else params
+    reference = None
+    if params is not None:
+        sp = params if hasattr(params, "ligaments") else load_params(params)
+        reference = intact_reference_pose(Segment(sp))
+    kind = ElastomericDisc if implant_name(protocol, name) == "elastomeric" else BallSocketImplant
+    return kind(reference=reference)
 
 
 def share_axes_of(implant) -> tuple[str, np.ndarray | None]:
