@@ -192,7 +192,7 @@ def test_platform_rig_starts_balanced_on_the_shaft():
 
 @pytest.mark.parametrize("params", [
     "de_jager_1996",
-    pytest.param("biofidelic", marks=pytest.mark.xfail(strict=False, reason=(
+    pytest.param("biofidelic", marks=pytest.mark.xfail(strict=False, raises=AssertionError, reason=(
         "its facets just touch at the unloaded pose, where the specimen's central-difference tangent "
         "straddles the contact: the platform bounces (-1.8, -0.2, -3.2 mm at 150/200/300 ms) where the "
         "free rig moves -0.2 mm")))])

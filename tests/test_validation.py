@@ -48,7 +48,7 @@ def test_moment_cases_within_one_sd(results, facets):
 @pytest.mark.parametrize("facets", FACETS)
 @pytest.mark.parametrize("name", [
     "AS", "PS", "TNS", "CMP",
-    pytest.param("LS", marks=pytest.mark.xfail(strict=False, reason=(
+    pytest.param("LS", marks=pytest.mark.xfail(strict=False, raises=AssertionError, reason=(
         "measured x1.15 (cylinder) / x1.07 (hyperellipsoid) against the thesis set's x1.04 / x1.05: "
         "the thesis set's overlapping facets (171 N at neutral) stiffened lateral shear"))),
 ])
