@@ -215,22 +215,6 @@ def specimen_params(spread: Spread, factors: np.ndarray, name: str = "specimen")
 
 # ------------------------------------------------------------------ one specimen
 
-def _implant_at(name: str, intact):
-    """A model implant inserted at the intact specimen's unloaded pose, centred on its own
-    disc centre (the ball's centre of rotation the usual distance below it)."""
-    from vertebra_model.implants import (
-        BALL_COR_BELOW_DISC_CENTRE_M,
-        BallSocketImplant,
-        ElastomericDisc,
-        intact_reference_pose,
-    )
-    R, p = intact_reference_pose(intact)
-    D = p + R @ intact.params.o_K5
-    if name == "elastomeric":
-        return ElastomericDisc(reference=(R, p), centre=D)
-    return BallSocketImplant(reference=(R, p), centre=D - np.array([0.0, 0.0, BALL_COR_BELOW_DISC_CENTRE_M]))
-
-
 def _lockstep(proto, mode: str, implant: str | None, params, effects: str, seed: int) -> list[dict]:
     """The protocol in lockstep with this specimen; one row per moment extreme: the rig's
     measured rotation, the statics of the intact (and implanted) specimen at the same load,
@@ -239,6 +223,7 @@ def _lockstep(proto, mode: str, implant: str | None, params, effects: str, seed:
     from platform_ctrl.plant import Effects
     from spinehil.hil.assembly import build
     from spinehil.hil.lockstep import Lockstep
+    from spinehil.hil.specimens import implant_at
     from spinehil.implant_run import AXES, ExtremeTap, _motion, run_to_end
     from vertebra_model.implants import (
         implanted_equilibrium,
@@ -250,14 +235,14 @@ def _lockstep(proto, mode: str, implant: str | None, params, effects: str, seed:
     intact = Segment(params)
     g = load_platform()
     R, p = intact_reference_pose(intact)           # the specimen mounted at its own unloaded pose
-    ls = Lockstep(build(mode, proto, implant=_implant_at(implant, intact) if mode == "implant" else None,
+    ls = Lockstep(build(mode, proto, implant=implant_at(implant, intact) if mode == "implant" else None,
                         effects=Effects.parse(effects), seed=seed, params=params, geometry=g,
                         T_0K5=(R, g.p_EE0 + p)))
     tap = ExtremeTap(proto, ls)
     run_to_end(ls, tap.t_end, tap, mode)
     if mode == "implant":
         # the chain of implanted equilibria starts at the implanted (reference) pose, unloaded
-        tissues, pred = Segment(params, disc=False), _implant_at(implant, intact)
+        tissues, pred = Segment(params, disc=False), implant_at(implant, intact)
         q_i, st, prev = None, pred.initial_state, None
     q_s, rows = None, []
     for (t, phase, j), k in zip(tap.inst, tap.todo):

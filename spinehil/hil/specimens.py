@@ -59,24 +59,39 @@ def tissue_params(protocol):
     return getattr(getattr(protocol, "specimen", None), "params", None)
 
 
+def implant_at(name: str, intact) -> object:
+    """The model implant ``name`` (its own default parameters) inserted at the unloaded pose of
+    the intact segment ``intact`` (a :class:`vertebra_model.model.Segment` with its disc), centred
+    on that segment's disc centre (the ball's centre of rotation the usual distance below it):
+    where rig and model place K5 for those tissues (:func:`~spinehil.hil.nodes.reference_K5`),
+    so the implant is unloaded in the slot at the neutral TCP (docs/implants.md, "Reference pose")."""
+    from vertebra_model.implants import (
+        BALL_COR_BELOW_DISC_CENTRE_M,
+        BallSocketImplant,
+        ElastomericDisc,
+        intact_reference_pose,
+    )
+    R, p = intact_reference_pose(intact)
+    D = p + R @ intact.params.o_K5
+    if implant_name(name=name) == "elastomeric":
+        return ElastomericDisc(reference=(R, p), centre=D)
+    return BallSocketImplant(reference=(R, p), centre=D - np.array([0.0, 0.0, BALL_COR_BELOW_DISC_CENTRE_M]))
+
+
 def implant_of(protocol=None, name: str | None = None, params=None):
-    """The model implant itself (its own default parameters) for :func:`implant_name`, implanted
-    at the unloaded pose of the intact segment whose tissues surround it: the vertebra
+    """The model implant for :func:`implant_name`, inserted among the tissues of the vertebra
     parameter set ``params`` (a name, TOML path or SegmentParams), else the protocol's
-    (:func:`tissue_params`), else the default set. That pose is where the rig and the model
-    place K5 (:func:`~spinehil.hil.nodes.reference_K5`), so the implant is unloaded in the slot
-    at the neutral TCP; an implant referred to another set's pose starts loaded (0.3 mm and
-    0.12 deg off between the thesis set and the default one: a 200 N start on the ball)."""
-    from vertebra_model.implants import BallSocketImplant, ElastomericDisc, intact_reference_pose
+    (:func:`tissue_params`), else the default set (:func:`implant_at`). An implant referred
+    to another set's pose starts loaded: the thesis set's unloaded pose lies 0.30 mm and
+    0.12 deg from the default set's, a 200 N start on the ball."""
+    from vertebra_model.implants import BallSocketImplant, ElastomericDisc
     from vertebra_model.model import Segment
     from vertebra_model.parameters import load_params
+    name = implant_name(protocol, name)
     params = tissue_params(protocol) if params is None else params
-    reference = None
-    if params is not None:
-        sp = params if hasattr(params, "ligaments") else load_params(params)
-        reference = intact_reference_pose(Segment(sp))
-    kind = ElastomericDisc if implant_name(protocol, name) == "elastomeric" else BallSocketImplant
-    return kind(reference=reference)
+    if params is None:                           # the default set: the implants' own defaults
+        return ElastomericDisc() if name == "elastomeric" else BallSocketImplant()
+    return implant_at(name, Segment(params if hasattr(params, "ligaments") else load_params(params)))
 
 
 def share_axes_of(implant) -> tuple[str, np.ndarray | None]:
