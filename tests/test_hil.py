@@ -452,7 +452,8 @@ BALL_SOCKET_MEASURED = {"none": "0.40 deg (flexion/extension) and 0.90 deg (late
 
 @pytest.mark.slow          # fewer cycles in the default suite: tests/test_short_runs.py
 @pytest.mark.parametrize("effects", [pytest.param(e, marks=pytest.mark.xfail(
-    strict=False, raises=AssertionError, reason=f"measured {BALL_SOCKET_MEASURED[e]} against {BALL_SOCKET_TARGET_DEG} deg"))
+    strict=False, raises=AssertionError,
+    reason=f"measured {BALL_SOCKET_MEASURED[e]} against {BALL_SOCKET_TARGET_DEG} deg"))
     for e in ("none", "all")])
 def test_ball_and_socket_under_half_hertz_cycles(effects):
     """protocols/implant_ball_socket.toml (+-1.5 Nm flexion/extension, +-0.5 Nm lateral

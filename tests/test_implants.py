@@ -222,7 +222,6 @@ def test_ball_socket_friction_sticks_and_reverses_along_a_path(ref):
 
 # ------------------------------------------------------------------ equilibria and load sharing
 
-
 @pytest.mark.parametrize("params", [None, "de_jager_1996"])
 @pytest.mark.parametrize("name", ["elastomeric", "ball_socket"])
 def test_the_rigs_implant_is_unloaded_at_the_neutral_tcp(name, params):
@@ -237,6 +236,7 @@ def test_the_rigs_implant_is_unloaded_at_the_neutral_tcp(name, params):
     spec = ImplantSpecimen(implant_of(name=name, params=params), g, T_0K5=reference_K5(g, params))
     w = spec.update(np.eye(3), g.p_EE0.copy(), np.zeros(6))       # the static wrench at the neutral TCP
     assert np.abs(w[:3]).max() < 1e-6 and np.abs(w[3:]).max() < 1e-8, w
+
 
 @pytest.mark.parametrize("make", [ElastomericDisc, BallSocketImplant])
 def test_implanted_equilibrium_balances(no_disc, make):
@@ -408,8 +408,9 @@ def test_max_error_table_is_per_motion_and_frequency():
     assert both["flexion"] == {"0.5": 0.3, "0.1": 0.02}
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="measured 1.09 deg in flexion (0.92 with the thesis parameter set "
-                                        "de_jager_1996), 0.03-0.13 in extension, against 0.3 deg")
+@pytest.mark.xfail(strict=False, raises=AssertionError,
+                   reason="measured 1.09 deg in flexion (0.92 with the thesis parameter set de_jager_1996), "
+                          "0.03-0.13 in extension, against 0.3 deg")
 def test_one_half_hertz_flexion_cycle_is_rendered_within_target(tmp_path):
     """The elastomeric disc under one 0.5 Hz +-3 Nm flexion/extension cycle (50-150 N), every
     plant effect on: both extremes within 0.3 deg of the implanted statics (a few seconds; the
@@ -444,7 +445,8 @@ def _render_case(case, missed):
     marks = [pytest.mark.slow]
     if missed:
         target = RENDER_TARGET_DEG[f"{case[1]:g}"]
-        marks.append(pytest.mark.xfail(strict=False, raises=AssertionError, reason=f"measured {missed} against {target} deg"))
+        marks.append(pytest.mark.xfail(strict=False, raises=AssertionError,
+                                       reason=f"measured {missed} against {target} deg"))
     return pytest.param(*case, marks=marks, id=f"{case[0]}-{case[1]:g}Hz")
 
 

@@ -45,12 +45,14 @@ def _shorter_ball_socket(tmp_path, monkeypatch, flexion_cycles, lateral_cycles):
 # protocol's three cycles to settle (one: 3.7 deg off, two: 2.1); the 0.3 deg target is missed
 # (test_hil.BALL_SOCKET_MEASURED; here flexion 0.83 deg after one cycle, lateral bending 0.79)
 BALL_SOCKET_SHORT_CYCLES = {"none": (1, 1), "all": (1, 3)}
-SHORT_MISSED = pytest.mark.xfail(strict=False, raises=AssertionError, reason="measured 0.83 deg (flexion, one cycle) and 0.79 deg "
-                                                      "(lateral bending) against 0.3 deg (docs/hil.md)")
+SHORT_MISSED = pytest.mark.xfail(strict=False, raises=AssertionError,
+                                 reason="measured 0.83 deg (flexion, one cycle) and 0.79 deg (lateral bending) "
+                                        "against 0.3 deg (docs/hil.md)")
 
 
 @pytest.mark.parametrize("effects", [pytest.param("none", marks=[pytest.mark.slow, pytest.mark.xfail(
-    strict=False, raises=AssertionError, reason="the whole protocol measured 0.40 / 0.90 deg with the effects off against 0.3")]),
+    strict=False, raises=AssertionError,
+    reason="the whole protocol measured 0.40 / 0.90 deg with the effects off against 0.3")]),
                                      pytest.param("all", marks=SHORT_MISSED)])   # none: slow, for time
 def test_ball_and_socket_under_fewer_half_hertz_cycles(tmp_path, monkeypatch, effects):
     """test_hil.py::test_ball_and_socket_under_half_hertz_cycles on fewer cycles: each extreme

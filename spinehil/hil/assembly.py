@@ -24,7 +24,8 @@ from typing import Callable, Iterable
 from spinehil.core.errors import InputError
 from spinehil.hil.messages import MODES, NO_RUN, Codec, supervisor_watch_s
 from spinehil.hil.nodes import DEADLINE_S, HEARTBEAT_BACKSTOP_S, ControllerNode, ModelNode, ReplayRigNode, RigNode, SupervisorNode
-from spinehil.hil.specimens import ImplantSpecimen, free_slot, implant_of, share_axes_of, specimen_of, tissue_params
+from spinehil.hil.specimens import (ImplantSpecimen, free_slot, implant_of, share_axes_of, specimen_of,
+                                    tissue_params)
 
 ROLES = ("supervisor", "rig", "controller", "model")   # also the order a lockstep tick runs them in
 
