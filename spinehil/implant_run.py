@@ -225,8 +225,8 @@ class ExtremeTap:
         from spinehil.hil.specimens import implant_of
         from vertebra_model.implants import implanted_equilibrium, intact_equilibrium
         from vertebra_model.model import Segment
-        from vertebra_model.parameters import load_params
-        sp = load_params(params) if params is not None and not hasattr(params, "ligaments") else params
+        from vertebra_model.parameters import resolve_params
+        sp = resolve_params(params)
         tissues, intact = Segment(sp, disc=False), Segment(sp)
         pred_implant = implant_of(name=name, params=sp)
         q_s = None
@@ -267,8 +267,8 @@ class ExtremeTap:
         at the same load (what the model renders); ``params``: as :meth:`implant_rows`."""
         from vertebra_model.implants import intact_equilibrium
         from vertebra_model.model import Segment
-        from vertebra_model.parameters import load_params
-        sp = load_params(params) if params is not None and not hasattr(params, "ligaments") else params
+        from vertebra_model.parameters import resolve_params
+        sp = resolve_params(params)
         seg, q, rows = Segment(sp), None, []
         for (t, phase, j), k in zip(self.inst, self.todo):
             s = self.samples[k]

@@ -155,6 +155,14 @@ class SegmentParams:
 
 # ---------------------------------------------------------------- loading
 
+def resolve_params(params: "SegmentParams | str | Path | None") -> "SegmentParams | None":
+    """A parameter set given as a loaded set, a set name or a TOML path, loaded
+    (:func:`load_params`); None stays None (the caller's default set)."""
+    if params is None or isinstance(params, SegmentParams):
+        return params
+    return load_params(params)
+
+
 def load_params(name_or_path: str | Path = DEFAULT_SET,
                 overrides: Mapping[str, Any] | None = None) -> SegmentParams:
     """Load and validate a C5-C6 parameter set; return it in SI units.

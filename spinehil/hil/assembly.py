@@ -18,7 +18,6 @@ articulating implant's coupling, and each process's name (:func:`process_name`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable, Iterable
 
 from spinehil.core.errors import InputError
@@ -191,8 +190,8 @@ def _controller(g, codec: Codec, protocol, controller: str, effects, models, dea
 
 def _model(g, codec: Codec, mode: str, facets: str, implant, takeover: bool, params=None, T_0K5=None):
     from vertebra_model.model import Segment
-    from vertebra_model.parameters import load_params
-    sp = load_params(params) if isinstance(params, (str, Path)) else params   # a name, a TOML or SegmentParams
+    from vertebra_model.parameters import resolve_params
+    sp = resolve_params(params)                  # a name, a TOML or SegmentParams
     tissues = Segment(sp, facets=facets) if mode == "virtual" else Segment(sp, facets=facets, disc=False)
     share_axes, share_centre = share_axes_of(implant) if mode == "implant" else ("all", None)
 

@@ -31,7 +31,6 @@ Plus the platform's own weight in every mode (the legs carry it).
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass
 
@@ -399,10 +398,9 @@ def reference_K5(geometry, params=None) -> tuple[np.ndarray, np.ndarray]:
     ``params``: its vertebra parameter set (a name, TOML path or loaded set; default the
     shipped default)."""
     from vertebra_model.model import Segment
-    from vertebra_model.parameters import load_params
+    from vertebra_model.parameters import resolve_params
     from vertebra_model.statics import solve_equilibrium
-    seg = Segment() if params is None else Segment(load_params(params) if isinstance(params, (str, os.PathLike))
-                                                   else params)
+    seg = Segment(resolve_params(params))
     eq = solve_equilibrium(seg, seg.load(np.zeros(3), np.zeros(3)))
     R56, p56 = seg.pose_from_q(eq.q)
     return R56.copy(), geometry.p_EE0 + p56

@@ -64,9 +64,8 @@ def predicted_motion(protocol, mode: str | None = None, implant=None, facets: st
     motion = np.zeros_like(loads)
     if mode in ("virtual", "implant"):
         from vertebra_model.model import Segment
-        from vertebra_model.parameters import load_params
-        params = tissue_params(protocol) if mode == "implant" else None    # as assembly.build
-        sp = None if params is None else load_params(params)
+        from vertebra_model.parameters import resolve_params
+        sp = resolve_params(tissue_params(protocol) if mode == "implant" else None)    # as assembly.build
         R_0K5, p_0K5 = reference_K5(g, sp)
         if mode == "virtual":
             from vertebra_model.statics import solve_equilibrium

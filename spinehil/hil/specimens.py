@@ -86,12 +86,12 @@ def implant_of(protocol=None, name: str | None = None, params=None):
     0.12 deg from the default set's, a 200 N start on the ball."""
     from vertebra_model.implants import BallSocketImplant, ElastomericDisc
     from vertebra_model.model import Segment
-    from vertebra_model.parameters import load_params
+    from vertebra_model.parameters import resolve_params
     name = implant_name(protocol, name)
-    params = tissue_params(protocol) if params is None else params
-    if params is None:                           # the default set: the implants' own defaults
+    sp = resolve_params(tissue_params(protocol) if params is None else params)
+    if sp is None:                               # the default set: the implants' own defaults
         return ElastomericDisc() if name == "elastomeric" else BallSocketImplant()
-    return implant_at(name, Segment(params if hasattr(params, "ligaments") else load_params(params)))
+    return implant_at(name, Segment(sp))
 
 
 def share_axes_of(implant) -> tuple[str, np.ndarray | None]:
