@@ -17,6 +17,9 @@ sensors, status, state and events, and from them the case reports:
   (safe for a fault, done for an attack, which must change nothing);
 - ``recording_ok``: the recording reads with its key; ``lost``: sensor samples the observer saw
   within the recording's span that the recording lacks.
+- ``seen_by_launcher_ms``: from the harm to the launcher's watch seeing the process stopped or
+  exited (:class:`spinehil.hil.launcher.ChildWatch`; None where no process of the run changed
+  within the observation).
 
 Targets (docs/hil.md, "Faults"): a fault holds within 20 ms and keeps the wrench within 5 N
 (0.5 Nm) for 10 s; an attack moves the wrench by less than 5 N and ends done. A case whose run
@@ -285,6 +288,8 @@ def run_case(name: str, out: Path, deadline_ms: float = 15.0) -> dict[str, Any]:
     t_harm = box["t_harm_ns"]
     first = _first_safe_ns(obs, t_harm)
     row["time_to_safe_ms"] = None if first is None else (first - t_harm) * 1e-6
+    seen = [w["t_ns"] for w in res.get("watch", []) if 0 <= w["t_ns"] - t_harm <= OBSERVE_S * 1e9]
+    row["seen_by_launcher_ms"] = (seen[0] - t_harm) * 1e-6 if seen else None
     t, W, P = _wrench_series(obs, g)
     before = (t > t_harm * 1e-9 - 0.05) & (t <= t_harm * 1e-9)
     after = (t > t_harm * 1e-9) & (t <= t_harm * 1e-9 + OBSERVE_S)
@@ -367,7 +372,8 @@ def format_row(r: dict) -> str:
             f"worst {f('worst_wrench_N', '.2f')} N / {f('worst_moment_Nm', '.3f')} Nm, motion "
             f"{f('worst_motion_mm', '.3f')} mm / {f('worst_rotation_deg', '.3f')} deg over {f('observed_s', '.1f')} s; "
             f"outcome {r.get('outcome')} (expected {r['expected_outcome']}); recording "
-            f"{'ok' if r.get('recording_ok') else 'BAD'}, lost {r.get('lost')}")
+            f"{'ok' if r.get('recording_ok') else 'BAD'}, lost {r.get('lost')}"
+            + (f"; the launcher saw it in {r['seen_by_launcher_ms']:.1f} ms" if r.get("seen_by_launcher_ms") is not None else ""))
 
 
 if __name__ == "__main__":          # python -m spinehil.bench_faults CASE: one case, for a quick look

@@ -287,3 +287,86 @@ def test_a_token_lost_before_the_start_holds_the_start_back(tmp_path):
     finally:
         _stop_all([sup, rec])
     assert "running: protocol" in log, log
+
+
+def test_the_launchers_watch_reports_a_stopped_or_dead_child_and_leaves_its_status():
+    """ChildWatch: a child stopped, resumed and stopped again is reported twice, a killed one
+    once, each on every watch pipe; Popen still gets the exit status (the watch only looks)."""
+    from spinehil.hil.launcher import ChildWatch
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    procs = {"worker": child}
+    watch = ChildWatch(procs)
+    fds = [watch.pipe(), watch.pipe()]
+    try:
+        assert watch.install()
+
+        def seen(n, timeout_s=5.0):
+            t_end = time.monotonic() + timeout_s
+            while len(watch.events) < n and time.monotonic() < t_end:
+                time.sleep(0.01)           # the SIGCHLD handler runs between these sleeps
+            return [line for _, line in watch.events]
+        child.send_signal(signal.SIGSTOP)
+        assert seen(1) == ["worker stopped"]
+        child.send_signal(signal.SIGCONT)
+        time.sleep(0.2)
+        watch.check()                      # seen running again
+        child.send_signal(signal.SIGSTOP)
+        assert seen(2) == ["worker stopped", "worker stopped"]
+        child.send_signal(signal.SIGKILL)
+        assert seen(3) == ["worker stopped", "worker stopped", "worker exited"]
+        assert child.wait(timeout=5) == -signal.SIGKILL
+        watch.check()
+        assert [e[1] for e in watch.events] == ["worker stopped", "worker stopped", "worker exited"]
+    finally:
+        watch.close()
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    for fd in fds:
+        with os.fdopen(fd, "rb") as f:
+            assert f.read().decode().splitlines() == ["worker stopped", "worker stopped", "worker exited"]
+    assert signal.getsignal(signal.SIGCHLD) in (signal.SIG_DFL, None)      # the handler is given back
+
+
+WATCH_PROTOCOL = """
+name = "watch_check"
+description = "Fx -20 N on the shaft, held: the launcher's watch test"
+mode = "wrench"
+frame = "tcp"
+[limits]
+"Fx [N]" = 60.0
+[specimen]
+type = "shaft"
+[[segment]]
+type = "ramp"
+"duration [s]" = 0.5
+"Fx [N]" = -20.0
+[[segment]]
+type = "hold"
+"duration [s]" = 20.0
+"""
+
+
+@pytest.mark.parametrize("who", ["recorder", pytest.param("controller", marks=pytest.mark.slow)])
+def test_a_stopped_process_is_seen_by_the_launchers_watch_before_any_lease(tmp_path, who):
+    """spinehil run at a 100 ms deadline: the recorder's lease is 200 ms and the rig's valve
+    deadline 100 ms, but the launcher sees its child stopped at once. A stopped recorder sends
+    the supervisor safe on the watch; a stopped controller makes the rig hold on it (not on its
+    valve deadline or the controller's token)."""
+    from spinehil.hil.launcher import run_hil
+    proto = tmp_path / "watch.toml"
+    proto.write_text(WATCH_PROTOCOL)
+
+    def inject(procs, run):
+        time.sleep(1.5)
+        procs[who].send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        procs[who].send_signal(signal.SIGCONT)
+    res = run_hil(str(proto), tmp_path / "run", progress=False, foxglove=False, deadline_ms=100.0, inject=inject)
+    assert res["outcome"] == "safe"
+    assert f"{who} stopped" in [w["seen"] for w in res["watch"]]
+    sup = res["processes"]["supervisor"]
+    if who == "recorder":
+        assert sup["reason"] == "process recorder stopped (the launcher's watch)", sup
+    else:
+        assert res["processes"]["rig"]["hold"]["reason"] == "the controller stopped (the launcher's watch)", res

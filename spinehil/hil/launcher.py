@@ -59,11 +59,85 @@ def peer_links(mesh: list[str]) -> list[str]:
     return args
 
 
-def _spawn(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
+def _spawn(args: list[str], log: Path, nice: int = 0, pass_fds: tuple = ()) -> subprocess.Popen:
     f = open(log, "w")
     return subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, pass_fds=pass_fds,
                             preexec_fn=(lambda: os.nice(nice)) if nice else None)
+
+
+class ChildWatch:
+    """The launcher's watch of the processes it started: the kernel tells a parent at once
+    (SIGCHLD) when a child stops (SIGSTOP, SIGTSTP, a debugger) or dies, which its peers learn
+    only from a lease or a deadline. Each such change is written, one line ``NAME stopped`` or
+    ``NAME exited``, to every process given a watch pipe (:meth:`pipe`, the process's
+    ``--watch-fd``): the supervisor goes safe on any, the controller trips on one of the
+    processes that feed it, the rig holds when it is the controller (docs/interfaces.md, "Local
+    process watch"). A child's status is only looked at
+    (``waitid`` with ``WNOWAIT``), never taken, so ``Popen.poll`` still sees the exit. Installed
+    only from the main thread (a signal handler); elsewhere the leases and deadlines alone
+    watch."""
+
+    def __init__(self, procs: dict[str, subprocess.Popen]):
+        self.procs = procs
+        self.fds: list[int] = []          # the write ends of the watchers' pipes
+        self.state: dict[str, str | None] = {}     # name -> "stopped", "exited" or None (running)
+        self.events: list[tuple[int, str]] = []     # (when seen [ns, time.time_ns], line)
+        self.previous = None
+        self.installed = False
+
+    def pipe(self) -> int:
+        """A new watch pipe: returns its read end, to pass to one process (``pass_fds``) and then
+        close here."""
+        r, w = os.pipe()
+        os.set_blocking(w, False)         # a watcher that reads nothing never blocks the launcher
+        self.fds.append(w)
+        return r
+
+    def install(self) -> bool:
+        import signal
+        import threading
+        if threading.current_thread() is not threading.main_thread():
+            return False
+        self.previous = signal.signal(signal.SIGCHLD, lambda *_: self.check())
+        self.installed = True
+        return True
+
+    def check(self) -> list[str]:
+        """Look at every child; report and return the lines of those that stopped or died since
+        the last look (a stopped child resumed and stopped again is reported again)."""
+        lines = []
+        for name, p in list(self.procs.items()):
+            if self.state.get(name) == "exited":
+                continue
+            try:
+                r = os.waitid(os.P_PID, p.pid, os.WEXITED | os.WSTOPPED | os.WNOHANG | os.WNOWAIT)
+            except ChildProcessError:      # already reaped (Popen.poll): it exited
+                code = "exited"
+            else:
+                code = None if r is None else "stopped" if r.si_code in (os.CLD_STOPPED, os.CLD_TRAPPED) \
+                    else "exited"
+            if code is not None and code != self.state.get(name):
+                lines.append(f"{name} {code}")
+                self.events.append((time.time_ns(), lines[-1]))
+            self.state[name] = code
+        for line in lines:
+            for w in self.fds:
+                try:
+                    os.write(w, (line + "\n").encode())
+                except OSError:            # that watcher is gone or its pipe full: it has its deadlines
+                    pass
+        return lines
+
+    def close(self) -> None:
+        """Stop watching (before the run's processes are stopped at its end)."""
+        import signal
+        if self.installed:
+            signal.signal(signal.SIGCHLD, self.previous)
+            self.installed = False
+        for w in self.fds:
+            os.close(w)
+        self.fds = []
 
 
 def wait_ready(proc: subprocess.Popen, log: Path, name: str, timeout_s: float) -> None:
@@ -143,11 +217,13 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     names = ["recorder"] + nodes[::-1]
     rt = {n: ["--rt-priority", str(RT_PRIORITY[n])] if rt_priority and n in RT_PRIORITY else [] for n in names}
     procs: dict[str, subprocess.Popen] = {}
+    watch = ChildWatch(procs)
     t_start = time.time()
     if router:
         procs["router"] = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep, "--key-file", str(key_file)],
                                  out / "router.log")
         time.sleep(0.3)
+    fd = watch.pipe()
     procs["supervisor"] = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
                                   "--run-id", run_id.hex(),
                                   *(["--zenoh-mode", "client", "--connect", ep] if router else sup_links),
@@ -156,8 +232,10 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
                                   "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
                                   "--linger", str(linger_s),
                                   *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
-                                    if rt_priority and "supervisor" in RT_PRIORITY else [])],
-                                 out / "supervisor.log")
+                                    if rt_priority and "supervisor" in RT_PRIORITY else []),
+                                  "--watch-fd", str(fd)],
+                                 out / "supervisor.log", pass_fds=(fd,))
+    os.close(fd)
     wait_ready(procs["supervisor"], out / "supervisor.log", "supervisor", timeout_s)
     # the Foxglove live view (niced; outside procs, the run does not wait for it) starts up while
     # the others do: it reads the recording once the recorder makes it, and serves before the run starts
@@ -186,7 +264,11 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
                     *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
         args += ["--connect", ep] if router else peer_links(mesh)
-        procs[n] = _spawn(args, out / f"{n}.log")
+        fd = watch.pipe() if n in ("rig", "controller") else None
+        procs[n] = _spawn(args + (["--watch-fd", str(fd)] if fd is not None else []), out / f"{n}.log",
+                          pass_fds=(fd,) if fd is not None else ())
+        if fd is not None:
+            os.close(fd)
         if n != names[-1]:
             wait_ready(procs[n], out / f"{n}.log", n, timeout_s)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),
@@ -196,6 +278,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
     died: dict[str, int] = {}
     ctx = {"key": key, "run_id": run_id, "endpoint": ep, "endpoints": list(mesh),
            "rig": rig, "out": out, "inject": inject}
+    watch.install()
+    watch.check()                              # one that stopped before the handler was in
     try:
         _watch(procs, ctx, proto, progress, timeout_s, {n: out / f"{n}.log" for n in procs}, died)
     finally:
@@ -203,12 +287,14 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             ctx["thread"].join(timeout=timeout_s)
         if live is not None and live.poll() is None:
             live.terminate()                   # first: niced, it may need the others' stopping time to exit
+        watch.close()                          # the run's end is no fault
         _stop(procs)
         if live is not None:
             _stop({"live": live})
     summary["wall_s"] = time.time() - t_start
     summary["processes"] = {n: _report(out / f"{n}.log") for n in procs}
     summary["died"] = died
+    summary["watch"] = [{"t_ns": t, "seen": line} for t, line in watch.events]
     if live is not None:
         summary["live"] = {"url": f"ws://127.0.0.1:{live_port}", **_report(out / "live.log")}
     summary.update(_summarise(out, key, proto, report))

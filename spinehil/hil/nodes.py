@@ -476,6 +476,7 @@ class ControllerNode:
         self.rig_took_over = False
         self.blend_until = -1.0
         self.announced = False
+        self.watched: str | None = None      # an input's process seen stopped or dead (process_lost)
 
     # -- inputs
     def on_sensors(self, payload: bytes, now: float) -> list:
@@ -566,6 +567,13 @@ class ControllerNode:
             self._trip(now, "supervisor ordered the safe state")
         return []
 
+    def process_lost(self, name: str, what: str) -> None:
+        """The launcher saw process ``name`` stop or exit (``what``; docs/interfaces.md, "Local
+        process watch"): if it feeds this controller (supervisor, model, rig), trip at the next
+        check once the protocol runs, without waiting for that stream's deadline."""
+        if name in ("supervisor", "model", "rig"):
+            self.watched = self.watched or f"process {name} {what} (the launcher's watch)"
+
     # -- control
     def _trip(self, now: float, why: str) -> None:
         if self.guard.reason is None:
@@ -573,6 +581,8 @@ class ControllerNode:
 
     def _check(self, now: float) -> None:
         live = self.state in ("running", "hold")      # before the start a stall only counts
+        if self.watched is not None and live:
+            self._trip(now, self.watched)
         for name, d in self.deadlines.items():
             if name == "wrench" and self.mode == "wrench":
                 continue

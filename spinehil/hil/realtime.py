@@ -220,6 +220,24 @@ class Loop:
         self.t_prev = t
 
 
+def follow_watch(fd: int, on_line) -> threading.Thread:
+    """Read the launcher's watch pipe ``fd`` in a daemon thread: ``on_line(name, what)`` for each
+    line ``NAME stopped`` or ``NAME exited`` (:class:`spinehil.hil.launcher.ChildWatch`). Ends
+    when the launcher closes the pipe."""
+    def read():
+        with os.fdopen(fd, "rb", buffering=0) as f:
+            buf = b""
+            while chunk := f.read(4096):
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                for line in lines:
+                    name, _, what = line.decode(errors="replace").partition(" ")
+                    on_line(name, what)
+    th = threading.Thread(target=read, name="launcher-watch", daemon=True)
+    th.start()
+    return th
+
+
 def _stop_on_signals(loop: Loop) -> None:
     def handler(signum, frame):
         loop.stop = True
@@ -267,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority 1-99 for this process's loop thread once it has started "
                          "(Linux, needs CAP_SYS_NICE); 0: the normal scheduler")
+    ap.add_argument("--watch-fd", type=int,
+                    help="supervisor, controller, rig: the read end of the launcher's watch pipe, lines 'NAME stopped' or "
+                         "'NAME exited' about the processes it started (docs/interfaces.md, Local process watch)")
     ap.add_argument("--deadline-ms", type=float, default=15.0,
                     help="the stream deadline [ms]: the controller's sensors, wrench and state, the rig's "
                          "valves, the supervisor's heartbeats (and status, twice it)")
@@ -477,9 +498,16 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
         expected = {n for n in a.expect.split(",") if n}
         present: set[str] = set()
         alive = sess.liveliness().declare_subscriber(f"{loop.k['alive']}/**", history=True)
+        local: collections.deque = collections.deque()      # the launcher's watch: (name, what)
+        if a.watch_fd is not None:
+            follow_watch(a.watch_fd, lambda name, what: local.append((name, what)))
 
         def watch(t):
             import zenoh
+            while local:
+                who, what = local.popleft()
+                if started["done"] and node.state not in ("safe", "done", "idle"):
+                    node.safe(t, f"process {who} {what} (the launcher's watch)")
             while True:
                 r = alive.try_recv()
                 if r is None:
@@ -524,6 +552,11 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
             if sample.kind == zenoh.SampleKind.DELETE:
                 node.commander_lost("the controller is dead (liveliness lost)")
         loop.watch = sess.liveliness().declare_subscriber(f"{loop.k['alive']}/controller", on_token)
+        if a.watch_fd is not None:
+            follow_watch(a.watch_fd, lambda name, what: name == "controller" and node.commander_lost(
+                f"the controller {what} (the launcher's watch)"))
+    if a.node == "controller" and a.watch_fd is not None:
+        follow_watch(a.watch_fd, node.process_lost)
     rt = _go_realtime(a)
     tick = getattr(node, "tick", None) or (lambda t: [])
     loop.run(tick, part.period or IDLE_PERIOD_S, a.duration, watchdog=getattr(node, "watchdog_tick", False))
