@@ -558,7 +558,7 @@ class LinearSpecimen:
     reference TCP pose: w = w_ref - K [dp; dtheta] - D [v; omega] (K0 axes, at the TCP).
 
     K [N/m, N/rad, Nm/m, Nm/rad], D likewise per m/s, rad/s. ``update`` may
-    change w_ref each sample (a nonlinear specimen linearised on the fly).
+    change w_ref each sample, and K with it (a nonlinear specimen linearised on the fly).
     """
 
     K: np.ndarray
@@ -587,11 +587,17 @@ class C5C6Specimen(LinearSpecimen):
     """The C5-C6 model as the specimen: C5 rides on the TCP, C6 sits on the rack.
 
     Each sample the model's wrench at the measured TCP displacement from the
-    clamp pose is the affine term, and K (its tangent at the clamp pose, by
-    central differences) carries it across the substeps. D: ``zeta_D`` of
-    critical against the platform's mass and inertia (``geometry``, default
-    the parameter file's), for the jig's structural damping.
+    clamp pose is the affine term, and K, its tangent by central differences,
+    carries it across the substeps. K is taken at the clamp pose and again
+    wherever the pose has moved more than :attr:`RETANGENT` from where it was last
+    taken: a tangent at a contact's onset (a set whose facets just touch at the
+    unloaded pose) is half the stiffness the platform meets once in contact, and
+    with that one the platform bounced (docs/actuator_notes.md). D: ``zeta_D``
+    of critical against the platform's mass and inertia (``geometry``, default
+    the parameter file's) with the clamp pose's K, for the jig's structural damping.
     """
+
+    RETANGENT = np.array([1e-5] * 3 + [5e-4] * 3)     # [m x3, rad x3]
 
     def __init__(self, segment, R_ref: np.ndarray, p_ref: np.ndarray, zeta_D: float = 0.05, geometry=None):
         from vertebra_model.statics import solve_equilibrium
@@ -599,13 +605,8 @@ class C5C6Specimen(LinearSpecimen):
         eq = solve_equilibrium(segment, segment.load(np.zeros(3), np.zeros(3)))   # the unloaded pose
         self.R56, self.p56 = segment.pose_from_q(eq.q)
         self.R_ref, self.p_ref = R_ref, p_ref
-        K = np.zeros((6, 6))
-        h = 1e-6
-        for j in range(6):
-            d = np.zeros(6)
-            d[j] = h
-            K[:, j] = -(self._w(d) - self._w(-d)) / (2 * h)
-        K = 0.5 * (K + K.T)
+        self.x_K = np.zeros(6)
+        K = self._tangent(self.x_K)
         # zeta_D of critical against the platform's mass and inertia (the jig's structural damping)
         D = 2 * zeta_D * np.sqrt(np.abs(np.diag(K)) * (load_platform() if geometry is None else geometry).mass_diag)
         super().__init__(K, np.diag(D), "c5c6")
@@ -614,8 +615,20 @@ class C5C6Specimen(LinearSpecimen):
         R = so3_exp(np.ascontiguousarray(x[3:])) @ self.R56
         return self.seg.wrench(R, self.p56 + x[:3])
 
+    def _tangent(self, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """-dW/dx at TCP displacement x [m, rad], symmetrised [N/m, N/rad, Nm/m, Nm/rad]."""
+        K = np.zeros((6, 6))
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = h
+            K[:, j] = -(self._w(x + d) - self._w(x - d)) / (2 * h)
+        return 0.5 * (K + K.T)
+
     def update(self, R, p, twist):
         x = np.concatenate([p - self.p_ref, so3_log(np.ascontiguousarray(R @ self.R_ref.T))])
+        if np.any(np.abs(x - self.x_K) > self.RETANGENT):
+            self.x_K = x
+            self.K = self._tangent(x)
         return self._w(x) + self.K @ x
 
 
@@ -681,6 +694,7 @@ class PlatformRig(_ActuatorBank):
         w = self.specimen.update(R, p, self.st[12:18])
         if w is not None:
             self.spec[12:18] = w
+            self.spec[18:54] = self.specimen.K.ravel()      # the tangent it was linearised with
         self.Q, self.k = advance_platform(self.P, self.X, self.buf, self.k, u, self.supply(self.time),
                                           self.st, self.geo, self.spec, self.dt_sub, self.n_sub)
         self.time += self.dt

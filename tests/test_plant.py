@@ -190,15 +190,12 @@ def test_platform_rig_starts_balanced_on_the_shaft():
     assert m.Q.shape == (6,) and np.all(np.isfinite(m.Q))
 
 
-@pytest.mark.parametrize("params", [
-    "de_jager_1996",
-    pytest.param("biofidelic", marks=pytest.mark.xfail(strict=False, raises=AssertionError, reason=(
-        "its facets just touch at the unloaded pose, where the specimen's central-difference tangent "
-        "straddles the contact: the platform bounces (-1.8, -0.2, -3.2 mm at 150/200/300 ms) where the "
-        "free rig moves -0.2 mm")))])
+@pytest.mark.parametrize("params", ["de_jager_1996", "biofidelic"])
 def test_c5c6_model_as_the_specimen(params):
     """The C5-C6 model between TCP and rack: its tangent is a stiffness (symmetric part
-    positive definite) and pulling the legs moves the platform against it."""
+    positive definite) and pulling the legs moves the platform against it. The biofidelic
+    set's facets just touch at the unloaded pose: with the tangent of that pose alone the
+    platform bounced to -5.4 mm at 300 ms."""
     from platform_ctrl.plant import C5C6Specimen
     from vertebra_model.model import Segment
     from vertebra_model.parameters import load_params
