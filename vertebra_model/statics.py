@@ -108,7 +108,8 @@ class NewtonResult(NamedTuple):
 
 
 # Armijo backtracking: accept a step that lowers |r|^2 by 1e-4 alpha of itself; the
-# step is halved down to 1/64 of the Newton step, then taken whatever it gives.
+# step is halved down to 1/64 of the Newton step (shortened to its bound), then taken whatever
+# it gives.
 ARMIJO = 1e-4
 MIN_STEP = 1.0 / 64
 # [N] (moments over L_CHAR) a stalled iteration whose residual is below this has converged: coal
@@ -117,18 +118,27 @@ MIN_STEP = 1.0 / 64
 # where coal found them apart, and Newton cycled between the two; docs/vertebra_model.md).
 # Tried only where the tight test (tol x the force scale) cannot be met.
 STALL_FLOOR_N = 5e-3
+# The intact segment's longest Newton step [m per translation, rad per rotation]: a longer one
+# is shortened to it before the backtracking. The neutral zone is soft, so the first step from
+# neutral overshoots deep into the facets (to -9.1 deg against -3.7 at the extension
+# equilibrium) and is halved four times there; over 34 loads (docs/vertebra_model.md, "The
+# Newton step's bound") this cut the residual evaluations by 16 % with the default set and
+# added 4 % with the thesis set. Not for the implanted solve: against the ball and socket's
+# 10 kN/mm lining a bounded step stalled.
+MAX_STEP = (5e-4, 5e-4, 5e-4, 0.03, 0.03, 0.03)
 
 
 def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, float, Any]],
                   q0: np.ndarray, tol: float = RESIDUAL_TOL, max_iter: int = 40,
-                  range_check: Callable[[np.ndarray], str | None] | None = None) -> NewtonResult:
+                  range_check: Callable[[np.ndarray], str | None] | None = None,
+                  max_step: tuple[float, ...] | None = None) -> NewtonResult:
     """Damped Newton-Raphson for r(q) = 0 (thesis 2.3.3), the one solver of the statics.
 
     ``residual(q)`` -> (r [N x3, Nm x3], K = -dr/dq, force scale [N], extra):
     the residual, its tangent, the magnitude of the forces in play and any
     state that goes with q (returned with the accepted iterate). The step
-    dq = K^-1 r is damped by Armijo backtracking on |r|^2 with the moments
-    scaled by L_CHAR; converged when that norm is below ``tol`` x the force
+    dq = K^-1 r, shortened to ``max_step`` [m x3, rad x3] where given, is damped
+    by Armijo backtracking on |r|^2 with the moments scaled by L_CHAR; converged when that norm is below ``tol`` x the force
     scale. ``range_check(q)``: None if the trial iterate q may be evaluated,
     else why not (a trial outside is halved; below 1/64 of the step the run
     fails with that reason); it may also raise. Stops on a singular K or
@@ -149,18 +159,19 @@ def damped_newton(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
         dq, regular = kernels.solve(K, r)          # compiled: numpy's call costs more than a 6x6 solve
         if not regular:
             break
-        alpha = 1.0
+        over = 0.0 if max_step is None else max(abs(d) / m for d, m in zip(dq.tolist(), max_step))
+        alpha = alpha_newton = 1.0 if over <= 1.0 else 1.0 / over      # shortened to max_step
         while True:
             q_try = q + alpha * dq
             why = None if range_check is None else range_check(q_try)
             if why is not None:
-                if alpha < MIN_STEP:
+                if alpha < MIN_STEP * alpha_newton:
                     return NewtonResult(q, it, False, r, math.sqrt(merit) / max(scale, 1e-12), extra, why)
                 alpha *= 0.5
                 continue
             r_t, K_t, scale_t, extra_t = residual(q_try)
             merit_t = _merit(r_t)
-            if merit_t <= (1.0 - ARMIJO * alpha) * merit or alpha < MIN_STEP:
+            if merit_t <= (1.0 - ARMIJO * alpha) * merit or alpha < MIN_STEP * alpha_newton:
                 break
             alpha *= 0.5
         q, r, K, scale, merit, extra = q_try, r_t, K_t, scale_t, merit_t, extra_t
@@ -188,7 +199,7 @@ def newton(segment: Segment, load: ExternalLoad, q0: np.ndarray, tol: float = RE
         _check_range(q, load)
         return None
 
-    res = damped_newton(residual, q0, tol, max_iter, range_check)
+    res = damped_newton(residual, q0, tol, max_iter, range_check, MAX_STEP)
     return res.q, res.iterations, res.converged, res.residual, res.relative
 
 

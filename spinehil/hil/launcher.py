@@ -133,7 +133,7 @@ class ChildWatch:
         """Stop watching (before the run's processes are stopped at its end)."""
         import signal
         if self.installed:
-            signal.signal(signal.SIGCHLD, self.previous)
+            signal.signal(signal.SIGCHLD, signal.SIG_DFL if self.previous is None else self.previous)
             self.installed = False
         for w in self.fds:
             os.close(w)
