@@ -171,6 +171,24 @@ def test_the_rigs_estop_and_safe_flag_reach_the_supervisor_and_the_controller():
     assert "rig is in its safe hold" in ls.ctrl.guard.reason
 
 
+def test_the_launchers_watch_trips_the_controller_on_its_inputs_once_running():
+    """A line of the launcher's watch (ControllerNode.process_lost) about a process that feeds
+    the controller trips it at its next sample once the protocol runs; one about the recorder,
+    or any before the start, does not (docs/interfaces.md, "Local process watch")."""
+    idle = Lockstep(build("wrench", load_protocol("demo_wrench"), seed=0))     # never started
+    idle.ctrl.process_lost("supervisor", "stopped")
+    idle.run(0.05)
+    assert idle.ctrl.guard.reason is None
+    ls = _run()
+    ls.run(2.0)
+    ls.ctrl.process_lost("recorder", "stopped")
+    ls.run(0.01)
+    assert ls.ctrl.guard.reason is None
+    ls.ctrl.process_lost("supervisor", "stopped")
+    ls.run(0.002)
+    assert ls.ctrl.guard.reason == "process supervisor stopped (the launcher's watch)"
+
+
 def test_a_stalled_supervisor_brings_the_controller_to_its_hold_within_20_ms():
     ls = _run()
     ls.run(2.0)
