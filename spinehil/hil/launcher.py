@@ -73,10 +73,9 @@ class ChildWatch:
     ``NAME exited``, to every process given a watch pipe (:meth:`pipe`, the process's
     ``--watch-fd``): the supervisor goes safe on any, the controller trips on one of the
     processes that feed it, the rig holds when it is the controller (docs/interfaces.md, "Local
-    process watch"). A child's status is only looked at
-    (``waitid`` with ``WNOWAIT``), never taken, so ``Popen.poll`` still sees the exit. Installed
-    only from the main thread (a signal handler); elsewhere the leases and deadlines alone
-    watch."""
+    process watch"). A child's status is only looked at (``waitid`` with ``WNOWAIT``), never
+    taken, so ``Popen.poll`` still sees the exit. Installed only from the main thread (a signal
+    handler); elsewhere the leases and deadlines alone watch."""
 
     def __init__(self, procs: dict[str, subprocess.Popen]):
         self.procs = procs

@@ -552,9 +552,11 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
             if sample.kind == zenoh.SampleKind.DELETE:
                 node.commander_lost("the controller is dead (liveliness lost)")
         loop.watch = sess.liveliness().declare_subscriber(f"{loop.k['alive']}/controller", on_token)
+        def on_watch(name, what):              # the launcher saw the controller stop or die
+            if name == "controller":
+                node.commander_lost(f"the controller {what} (the launcher's watch)")
         if a.watch_fd is not None:
-            follow_watch(a.watch_fd, lambda name, what: name == "controller" and node.commander_lost(
-                f"the controller {what} (the launcher's watch)"))
+            follow_watch(a.watch_fd, on_watch)
     if a.node == "controller" and a.watch_fd is not None:
         follow_watch(a.watch_fd, node.process_lost)
     rt = _go_realtime(a)
