@@ -328,23 +328,6 @@ def test_the_launchers_watch_reports_a_stopped_or_dead_child_and_leaves_its_stat
     assert signal.getsignal(signal.SIGCHLD) in (signal.SIG_DFL, None)      # the handler is given back
 
 
-WATCH_PROTOCOL = """
-name = "watch_check"
-description = "Fx -20 N on the shaft, held: the launcher's watch test"
-mode = "wrench"
-frame = "tcp"
-[limits]
-"Fx [N]" = 60.0
-[specimen]
-type = "shaft"
-[[segment]]
-type = "ramp"
-"duration [s]" = 0.5
-"Fx [N]" = -20.0
-[[segment]]
-type = "hold"
-"duration [s]" = 20.0
-"""
 
 
 @pytest.mark.parametrize("who", ["recorder", pytest.param("controller", marks=pytest.mark.slow)])
@@ -353,9 +336,10 @@ def test_a_stopped_process_is_seen_by_the_launchers_watch_before_any_lease(tmp_p
     deadline 100 ms, but the launcher sees its child stopped at once. A stopped recorder sends
     the supervisor safe on the watch; a stopped controller makes the rig hold on it (not on its
     valve deadline or the controller's token)."""
+    from spinehil.bench_faults import WRENCH_PROTOCOL
     from spinehil.hil.launcher import run_hil
     proto = tmp_path / "watch.toml"
-    proto.write_text(WATCH_PROTOCOL)
+    proto.write_text(WRENCH_PROTOCOL.format(hold=20.0))     # -40 N on the shaft, held
 
     def inject(procs, run):
         time.sleep(1.5)

@@ -93,6 +93,14 @@ class ChildWatch:
         self.fds.append(w)
         return r
 
+    def spawn(self, args: list[str], log: Path) -> subprocess.Popen:
+        """:func:`_spawn` a process that reads the watch: a pipe of its own, as ``--watch-fd``."""
+        fd = self.pipe()
+        try:
+            return _spawn([*args, "--watch-fd", str(fd)], log, pass_fds=(fd,))
+        finally:
+            os.close(fd)
+
     def install(self) -> bool:
         import signal
         import threading
@@ -222,19 +230,16 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         procs["router"] = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep, "--key-file", str(key_file)],
                                  out / "router.log")
         time.sleep(0.3)
-    fd = watch.pipe()
-    procs["supervisor"] = _spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
-                                  "--run-id", run_id.hex(),
-                                  *(["--zenoh-mode", "client", "--connect", ep] if router else sup_links),
-                                  "--protocol", protocol_name, "--mode", mode,
-                                  "--expect", ",".join(process_name(n) for n in nodes),
-                                  "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
-                                  "--linger", str(linger_s),
-                                  *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
-                                    if rt_priority and "supervisor" in RT_PRIORITY else []),
-                                  "--watch-fd", str(fd)],
-                                 out / "supervisor.log", pass_fds=(fd,))
-    os.close(fd)
+    procs["supervisor"] = watch.spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
+                                     "--run-id", run_id.hex(),
+                                     *(["--zenoh-mode", "client", "--connect", ep] if router else sup_links),
+                                     "--protocol", protocol_name, "--mode", mode,
+                                     "--expect", ",".join(process_name(n) for n in nodes),
+                                     "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
+                                     "--linger", str(linger_s),
+                                     *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
+                                       if rt_priority and "supervisor" in RT_PRIORITY else [])],
+                                     out / "supervisor.log")
     wait_ready(procs["supervisor"], out / "supervisor.log", "supervisor", timeout_s)
     # the Foxglove live view (niced; outside procs, the run does not wait for it) starts up while
     # the others do: it reads the recording once the recorder makes it, and serves before the run starts
@@ -263,11 +268,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
                     *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
         args += ["--connect", ep] if router else peer_links(mesh)
-        fd = watch.pipe() if n in ("rig", "controller") else None
-        procs[n] = _spawn(args + (["--watch-fd", str(fd)] if fd is not None else []), out / f"{n}.log",
-                          pass_fds=(fd,) if fd is not None else ())
-        if fd is not None:
-            os.close(fd)
+        procs[n] = (watch.spawn if n in ("rig", "controller") else _spawn)(args, out / f"{n}.log")
         if n != names[-1]:
             wait_ready(procs[n], out / f"{n}.log", n, timeout_s)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),

@@ -220,10 +220,13 @@ class Loop:
         self.t_prev = t
 
 
-def follow_watch(fd: int, on_line) -> threading.Thread:
+def follow_watch(fd: int | None, on_line) -> threading.Thread | None:
     """Read the launcher's watch pipe ``fd`` in a daemon thread: ``on_line(name, what)`` for each
     line ``NAME stopped`` or ``NAME exited`` (:class:`spinehil.hil.launcher.ChildWatch`). Ends
-    when the launcher closes the pipe."""
+    when the launcher closes the pipe. ``fd`` None (no ``--watch-fd``: started by hand): nothing."""
+    if fd is None:
+        return None
+
     def read():
         with os.fdopen(fd, "rb", buffering=0) as f:
             buf = b""
@@ -499,8 +502,7 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
         present: set[str] = set()
         alive = sess.liveliness().declare_subscriber(f"{loop.k['alive']}/**", history=True)
         local: collections.deque = collections.deque()      # the launcher's watch: (name, what)
-        if a.watch_fd is not None:
-            follow_watch(a.watch_fd, lambda name, what: local.append((name, what)))
+        follow_watch(a.watch_fd, lambda name, what: local.append((name, what)))
 
         def watch(t):
             import zenoh
@@ -555,9 +557,8 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
         def on_watch(name, what):              # the launcher saw the controller stop or die
             if name == "controller":
                 node.commander_lost(f"the controller {what} (the launcher's watch)")
-        if a.watch_fd is not None:
-            follow_watch(a.watch_fd, on_watch)
-    if a.node == "controller" and a.watch_fd is not None:
+        follow_watch(a.watch_fd, on_watch)
+    if a.node == "controller":
         follow_watch(a.watch_fd, node.process_lost)
     rt = _go_realtime(a)
     tick = getattr(node, "tick", None) or (lambda t: [])
