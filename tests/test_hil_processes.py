@@ -163,6 +163,7 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
         t0 = time.time()
         while "took over" not in (tmp_path / "replay.log").read_text() and time.time() - t0 < 60:
             time.sleep(0.1)
+        assert "took over" in (tmp_path / "replay.log").read_text(), (tmp_path / "replay.log").read_text()
         time.sleep(0.5)
         procs["rig"].send_signal(signal.SIGKILL)
         time.sleep(2.0)
@@ -170,7 +171,8 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     finally:
         _stop_all(procs.values())
     ctrl = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
-    assert ctrl["safe_reason"] is None, ctrl
+    assert ctrl["safe_reason"] is None, (ctrl, *(f"{n}.log: " + (tmp_path / f"{n}.log").read_text()[-2000:]
+                                                 for n in ("supervisor", "replay")))
     assert set(ctrl["reasons"]) <= {"sensors from the rig process that was replaced",
                                     "state deadline missed before the start", "sensors deadline missed before the start"}
     replay = json.loads((tmp_path / "replay.log").read_text().strip().splitlines()[-1])

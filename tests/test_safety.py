@@ -265,3 +265,24 @@ def test_a_session_without_the_run_key_cannot_reach_the_run():
     finally:
         for s in (outsider, wrong, member, run):
             s.close()
+
+
+def test_a_process_waits_for_its_links_and_says_when_one_is_missing(capsys):
+    """wait_for_links: linked to every endpoint given, it returns at once with their number; an
+    endpoint where nothing listens is waited for at most the timeout, then named on stderr."""
+    from spinehil.hil.launcher import free_port
+    from spinehil.hil.transport import session, wait_for_links
+    ep = nobody = f"tcp/127.0.0.1:{free_port()}"
+    while nobody == ep:
+        nobody = f"tcp/127.0.0.1:{free_port()}"
+    hub = session([ep], None, "peer", KEY)
+    member = session(None, [ep, nobody], "peer", KEY)
+    try:
+        t0 = time.monotonic()
+        assert wait_for_links(member, 1, timeout_s=5.0) == 1
+        assert time.monotonic() - t0 < 5.0
+        assert wait_for_links(member, 2, timeout_s=0.3) == 1
+        assert "linked to 1 of the 2 endpoints" in capsys.readouterr().err
+    finally:
+        member.close()
+        hub.close()

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from spinehil.hil.messages import FLAG_TAKEOVER, HEARTBEAT_S, Codec, keys, new_run_id, parse_run_id
-from spinehil.hil.transport import DEFAULT_PORT, read_key, route, session
+from spinehil.hil.transport import DEFAULT_PORT, read_key, route, session, wait_for_links
 
 if TYPE_CHECKING:                 # the nodes load lazily: a router process runs none
     from spinehil.hil.assembly import Part
@@ -302,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     connect = a.connect or ([] if a.node == "supervisor" and not client else [f"tcp/127.0.0.1:{DEFAULT_PORT}"])
     listen = a.listen or ([f"tcp/127.0.0.1:{DEFAULT_PORT}"] if a.node == "supervisor" and not client else None)
     sess = session(listen, connect, a.zenoh_mode, key)
+    wait_for_links(sess, len(connect))      # its declarations reach every process it links to directly
     try:
         if a.run_id:
             run_id = parse_run_id(a.run_id)

@@ -25,8 +25,10 @@ import hmac
 import json
 import os
 import signal
+import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 from spinehil.core.errors import InputError
@@ -95,6 +97,29 @@ def session(listen: list[str] | None = None, connect: list[str] | None = None, m
     if mode == "peer" and not listen:
         listen = ["tcp/127.0.0.1:0"]
     return zenoh.open(zenoh_config(listen, connect, mode, key, lease_s))
+
+
+LINK_WAIT_S = 5.0      # [s] how long a process waits for its links to every endpoint it connects to
+
+
+def wait_for_links(sess, n: int, timeout_s: float = LINK_WAIT_S) -> int:
+    """Wait until ``sess`` is linked to ``n`` Zenoh peers or routers (at most ``timeout_s`` [s]),
+    and return how many it has. ``zenoh.open`` can return before a slow link is made (Zenoh
+    retries it in the background); until then the session's declarations reach that peer only
+    through another one, and leave with it: a liveliness token seen only through a peer goes
+    away when that peer dies (three sessions on loopback), so a process taking over from
+    another would have the supervisor take the replaced one's death for its own. A session
+    short of links after the wait goes on (Zenoh keeps trying) and says so on stderr."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        have = len(list(sess.info.peers_zid())) + len(list(sess.info.routers_zid()))
+        if have >= n or time.monotonic() > t_end:
+            break
+        time.sleep(0.01)
+    if have < n:
+        print(f"zenoh: linked to {have} of the {n} endpoints given after {timeout_s:.0f} s; "
+              f"going on, zenoh keeps trying", file=sys.stderr, flush=True)
+    return have
 
 
 def token_session(connect: list[str], mode: str = "peer", key: bytes = b"", lease_s: float | None = None):
