@@ -40,7 +40,6 @@ def excitation(style: str, t: np.ndarray, rng: np.random.Generator, lo: float, h
     """A signal between lo and hi of one style: ``multisine`` (five random-phase sines,
     0.04-0.8 Hz), ``ramp_hold`` (ramps of 1-3 s to random levels, holds of 3-8 s), ``steps``
     (random levels held 1-5 s; ``smooth_s`` > 0: raised-cosine transitions of that length)."""
-    n = len(t)
     dt = float(t[1] - t[0])
     if style == "multisine":
         f = np.sort(rng.uniform(0.04, 0.8, 5))

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -199,7 +199,6 @@ def channel_terms(base, name: str, o, sign_k: float, q_seen: float | None = None
 
     # ---------------------------------------------------------------- regime (mechanical)
     x, v = np.ascontiguousarray(o.x), o.v
-    lin = o.group == "force" and base.kind != "actuator" or base.kind == "actuator"
     xu = "m" if (o.group == "force") else "rad"
     k_model = abs(_slope(o.yhat, x))
     ku = f"{u}/{xu}"
@@ -380,9 +379,7 @@ def actuator_terms(base) -> list[Term]:
     info = base.info.get("actuators", {})
     for i, inf in info.items():
         pn, qn = f"p{i}", f"Q{i}"
-        po, qo = base.outputs[pn], base.outputs[qn]
         m, s, p = inf["model"], inf["s_loo"], inf["p_loo"]
-        T = float(base.t[-1])
         # ---- input terms, per valve
         def tr(nm, pn=pn):
             return lambda h: {pn: [(nm, float(h[0]))]}
