@@ -115,7 +115,11 @@ def test_losing_the_controller_leaves_the_rig_holding_the_specimen_wrench(mode, 
     assert ls.sup.state == "safe"                  # the rig's event and the missing status tell it
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+# one seed in the default suite, the others slow (.ci/run runs both)
+SEEDS = [1] + [pytest.param(s, marks=pytest.mark.slow) for s in (2, 3, 4, 5)]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
 def test_the_rigs_hold_on_the_shaft_keeps_the_wrench_whatever_the_noise_and_the_moment(seed):
     """The rig's hold starts from what it learnt while commanded (the mean forces and pressures,
     and the commands' offset from its leak balance), so the -40 N on the shaft stays within 5 N
@@ -137,8 +141,9 @@ def test_the_rigs_hold_on_the_shaft_keeps_the_wrench_whatever_the_noise_and_the_
     assert worst[3:].max() <= 0.1 * HOLD_N, worst
 
 
-@pytest.mark.parametrize("mode,protocol,seed", [("wrench", "demo_wrench", s) for s in (1, 2, 3, 4, 5)]
-                         + [("virtual", "pure_moment_flexext", s) for s in (1, 2)])
+@pytest.mark.parametrize("mode,protocol,seed", [("wrench", "demo_wrench", 1), ("virtual", "pure_moment_flexext", 1)]
+                         + [pytest.param("wrench", "demo_wrench", s, marks=pytest.mark.slow) for s in (2, 3, 4, 5)]
+                         + [pytest.param("virtual", "pure_moment_flexext", 2, marks=pytest.mark.slow)])
 def test_the_controllers_hold_after_a_supervisor_stall_keeps_the_wrench(mode, protocol, seed):
     """The supervisor stalls: the controller holds (its state deadline) at the mean of its last
     good samples, with the rig's pressure gain and, a specimen being in the slot, the rig's force

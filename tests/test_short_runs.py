@@ -53,7 +53,7 @@ SHORT_MISSED = pytest.mark.xfail(strict=False, raises=AssertionError,
 @pytest.mark.parametrize("effects", [pytest.param("none", marks=[pytest.mark.slow, pytest.mark.xfail(
     strict=False, raises=AssertionError,
     reason="the whole protocol measured 0.40 / 0.90 deg with the effects off against 0.3")]),
-                                     pytest.param("all", marks=SHORT_MISSED)])   # none: slow, for time
+                                     pytest.param("all", marks=[pytest.mark.slow, SHORT_MISSED])])   # for time
 def test_ball_and_socket_under_fewer_half_hertz_cycles(tmp_path, monkeypatch, effects):
     """test_hil.py::test_ball_and_socket_under_half_hertz_cycles on fewer cycles: each extreme
     near the implanted statics within its tolerances."""
