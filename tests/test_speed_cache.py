@@ -9,6 +9,7 @@ import pytest
 
 from vertebra_model import kernels
 from vertebra_model.model import Segment
+from vertebra_model.statics import solve_equilibrium
 
 
 SCALE = np.array([1e-3, 1e-3, 1e-3, 0.15, 0.15, 0.15])      # joint range walked [m, rad]
@@ -36,7 +37,7 @@ def _separation_only(seg):
 def _count_coal(seg):
     calls = [0]
     for pair in seg.facet_pairs:
-        for name in ("collide_into", "coal_contact"):
+        for name in ("overlaps", "collide_into", "coal_contact"):
             f = getattr(pair, name)
 
             def counted(*a, f=f, **k):
@@ -172,3 +173,47 @@ def test_packed_constants_are_live(params):
         assert np.abs(seg.wrench(R, p) - w0).max() > 1e-6
         arr[...] = keep
         np.testing.assert_array_equal(seg.wrench(R, p), w0)
+
+
+def test_an_edge_on_a_face_needs_no_epa(params, monkeypatch):
+    """Cylinder pairs that coal's GJK finds overlapping: where one plate's rim lies on the other's
+    face, kernels.face_contacts gives the contact rows that coal's EPA normal would have chosen,
+    so the wrench, residual and tangent are those of asking EPA every time (fast and precise), and
+    EPA was asked for few of the contacts."""
+    rng = np.random.default_rng(7)           # the walk of test_separation_bounds_change_no_wrench
+    seg = Segment(params)
+    walk = _walk(seg, rng, 1200)
+
+    def run():
+        out = []
+        for k, (R, p, tw) in enumerate(walk):
+            precise = k % 3 == 0
+            out.append(seg.wrench(R, p, tw, precise=precise))
+            q = seg._q.copy()
+            r, K = seg.static_residual(q, seg.load(np.zeros(3), np.zeros(3)).row)[:2]
+            out.append(np.concatenate([r, K.ravel()]))
+        return out
+    calls = {"overlaps": 0, "collide_into": 0}
+    for pair in seg.facet_pairs:
+        for name in calls:
+            f = getattr(pair, name)
+
+            def counted(*a, f=f, name=name, **k):
+                calls[name] += 1
+                return f(*a, **k)
+            setattr(pair, name, counted)
+    fast = run()
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "face_contacts", lambda c, wk, todo: todo)     # every overlap to EPA
+        ref = run()
+    for a, b in zip(fast, ref):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(1.0, np.abs(b).max()))
+    # between the extension and flexion equilibria (1.8 Nm, 49 N: the HIL's range) no EPA at all
+    ext, flx = (solve_equilibrium(seg, seg.load(np.array([0.0, 0.0, -49.0]), np.array([0.0, s, 0.0]))).q
+                for s in (-1.8, 1.8))
+    calls.update(overlaps=0, collide_into=0)
+    touching = 0
+    for s in np.linspace(0.0, 1.0, 200):
+        seg.wrench(*seg.pose_from_q(ext + s * (flx - ext)))
+        touching += int(np.any(seg._fac_out[:, kernels.O_F] > 0.0))
+    assert touching > 10 and calls["collide_into"] == 0, (touching, calls)

@@ -66,10 +66,12 @@ class ContactGeometry:
     depth_normal: np.ndarray | None = None
 
 
-def _request(tolerance: float = _TOLERANCE_M) -> coal.CollisionRequest:
+def _request(tolerance: float = _TOLERANCE_M, contact: bool = True) -> coal.CollisionRequest:
+    """coal's collision request at ``tolerance`` [m]; ``contact`` False: GJK's answer alone (do
+    the shapes overlap, and a lower bound of their distance where not), no EPA."""
     req = coal.CollisionRequest()
     req.num_max_contacts = 1
-    req.enable_contact = True
+    req.enable_contact = contact
     req.gjk_tolerance = tolerance
     req.epa_tolerance = tolerance
     req.epa_max_iterations = 256
@@ -117,6 +119,8 @@ class FacetPair:
         self.h5, self.h6 = body5.half_height, body6.half_height
         self.request, self.result = _request(), coal.CollisionResult()
         self.request_fast = _request(_FAST_TOLERANCE_M)
+        self.overlap_request = (_request(contact=False), _request(_FAST_TOLERANCE_M, contact=False))
+        self.overlap_result = coal.CollisionResult()
         if model == "cylinder":
             self.shape5 = coal.Cylinder(body5.radius, 2.0 * body5.half_height)
             self.shape6 = coal.Cylinder(body6.radius, 2.0 * body6.half_height)
@@ -196,6 +200,15 @@ class FacetPair:
         row[kernels.C_N:kernels.C_N + 3] = c.normal
         row[kernels.C_W5:kernels.C_W5 + 3] = c.getNearestPoint1()
         return True
+
+    def overlaps(self, R5: np.ndarray, p5: np.ndarray, precise: bool) -> bool:
+        """coal's GJK alone at the world pose (R5, p5) of the C5 facet: do the shapes overlap
+        (``overlap_result`` keeps the distance bound where not). The cylinders' edge-on-face
+        depth then needs no EPA (:func:`vertebra_model.kernels.face_contacts`)."""
+        tf5, res = self.tf5, self.overlap_result
+        tf5.setTransform(R5, p5)
+        res.clear()
+        return bool(self.collide(tf5, self.tf6, self.overlap_request[0 if precise else 1], res))
 
     def contact(self, R_J: np.ndarray, p_J: np.ndarray) -> ContactGeometry | None:
         """Full contact geometry at the world pose (R_J, p_J) of joint frame J; None if apart."""

@@ -347,6 +347,75 @@ def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
     return force_dir, point, dpoint, dnormal, sin_alpha, depth, depth_normal, witness
 
 
+# [m] two candidates' overlaps closer than this are a tie that coal's EPA decides (its
+# tolerance is 1e-8 m)
+FACE_TIE_M = 1e-7
+
+
+@njit(cache=True)
+def _rim_on_face(R, t, g, edge5):
+    """One candidate of :func:`cylinder_contact` at the joint pose (R, t), geometry row g: C5's rim
+    on C6's face (``edge5``) or C6's rim on C5's face. Returns (depth [m]: how far the deepest
+    rim point lies below the face, i.e. the shapes' overlap along the face normal; margin [m]:
+    the face's radius less that point's distance from the face's axis (negative: not over the
+    face); the force direction on C5; the rim point)."""
+    R5 = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            R5[i, j] = R[i, 0] * g[G_RJ5 + j] + R[i, 1] * g[G_RJ5 + 3 + j] + R[i, 2] * g[G_RJ5 + 6 + j]
+    p5 = mat_vec(R, g[G_PJ5:G_PJ5 + 3]) + t
+    a5 = g[G_S5] * R5[:, 2]
+    a6 = g[G_S6] * np.array([g[G_R6 + 2], g[G_R6 + 5], g[G_R6 + 8]])
+    face5 = p5 + g[G_H5] * a5
+    face6 = g[G_P6:G_P6 + 3] + g[G_H6] * a6
+    c56 = dot3(a5, a6)
+    if edge5:
+        m, own, radius, other, oa, other_radius, fd = -a6 + c56 * a5, face5, g[G_R5], face6, a6, g[G_RR6], a6
+    else:
+        m, own, radius, other, oa, other_radius, fd = -a5 + c56 * a6, face6, g[G_RR6], face5, a5, g[G_R5], -a5
+    sm = math.sqrt(dot3(m, m))
+    e = own + radius * m / sm if sm > 1e-12 else own.copy()
+    d = e - other
+    lat = d - dot3(d, oa) * oa
+    return -dot3(d, oa), other_radius - math.sqrt(dot3(lat, lat)), fd, e
+
+
+@njit(cache=True)
+def face_contacts(c, wk, todo):
+    """The contact rows of the cylinder pairs in the bit mask ``todo`` (pairs coal's GJK found
+    overlapping) where the contact is a rim on a face, without coal's EPA. Of the two candidates
+    (:func:`_rim_on_face`), the one of the lesser overlap is taken (the penetration depth is
+    the least overlap over all directions) when that overlap is positive, less than the other's
+    by more than :data:`FACE_TIE_M`, and no larger than its rim point's margin on the face (a
+    sideways escape would be no shorter) nor than either plate's half thickness (nor would an
+    escape through the other side): then it is the face coal's EPA normal chooses in
+    :func:`cylinder_contact`, and the depth, force direction and witness are those of eq. 2.4
+    there. Returns the bit mask of the pairs left to coal's EPA (a rim on a rim, a near tie, a
+    contact deeper than its margin)."""
+    n_l, n_f = int(c[0, 0]), int(c[0, 1])
+    geo = constants(c)[12]
+    views = scratch(wk, n_l, n_f)
+    R, t, contacts = views[0], views[1], views[5]
+    left = 0
+    for k in range(n_f):
+        if not (todo >> k) & 1:
+            continue
+        d5, m5, f5, e5 = _rim_on_face(R, t, geo[k], True)
+        d6, m6, f6, e6 = _rim_on_face(R, t, geo[k], False)
+        if d6 < d5:
+            d5, m5, f5, e5, d6 = d6, m6, f6, e6, d5
+        if not (0.0 < d5 <= min(m5, geo[k, G_H5], geo[k, G_H6]) and d6 - d5 > FACE_TIE_M):
+            left |= 1 << k
+            continue
+        row = contacts[k]
+        row[C_MODE] = MODE_CYLINDER
+        row[C_DEPTH] = d5
+        for i in range(3):
+            row[C_N + i] = -f5[i]                 # as coal gives it: from C5 to C6
+            row[C_W5 + i] = e5[i]
+    return left
+
+
 # ----------------------------------------------------------------- assembly
 
 @njit(cache=True)

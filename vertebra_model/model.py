@@ -301,29 +301,33 @@ class Segment:
 
         gaps: per facet a lower bound of the distance between the facets [m]; where it is
         positive the pair is apart and coal is not asked. Where coal finds a pair apart, its
-        distance bound and the C5 facet's pose are kept for the next bounds.
+        distance bound and the C5 facet's pose are kept for the next bounds. Cylinders: coal's
+        GJK says whether the pair overlaps; a rim on a face then takes its depth from eq. 2.4
+        (:func:`~vertebra_model.kernels.face_contacts`), any other contact from coal's EPA.
         """
         if not self._use["facets"]:
             return
         contacts, given = self._contacts, self._given
         cylinder = self.facet_model == "cylinder"
+        overlapping = 0                # cylinder pairs coal's GJK found overlapping (bit mask)
         for k, pair in enumerate(self.facet_pairs):
             row = contacts[k]
             if gaps[k] > 0.0:          # proven apart: no need to ask coal
                 row[kernels.C_MODE] = kernels.MODE_NONE
                 continue
             if cylinder:
-                touching = pair.collide_into(R5s[k], p5s[k], precise, row)
-                row[kernels.C_MODE] = kernels.MODE_CYLINDER if touching else kernels.MODE_NONE
-                if not touching:
-                    self._remember_separation(k, pair, R5s[k], p5s[k])
+                row[kernels.C_MODE] = kernels.MODE_NONE
+                if pair.overlaps(R5s[k], p5s[k], precise):
+                    overlapping |= 1 << k
+                else:
+                    self._remember_separation(k, pair.overlap_result, R5s[k], p5s[k])
                 continue
             raw = pair.coal_contact(R, t, R5s[k], p5s[k], precise)
             g = None if raw is None else pair.refine_hyperellipsoid(raw[4], raw[5], raw[1], 0.0)
             if g is None:
                 row[kernels.C_MODE] = kernels.MODE_NONE
                 if raw is None:
-                    self._remember_separation(k, pair, R5s[k], p5s[k])
+                    self._remember_separation(k, pair.result, R5s[k], p5s[k])
                 continue
             row[kernels.C_MODE] = kernels.MODE_GIVEN
             row[kernels.C_DEPTH] = g.depth
@@ -331,10 +335,17 @@ class Segment:
             row[kernels.C_W5:kernels.C_W5 + 3] = g.witness_C5
             given[k, 0:3], given[k, 3:6] = g.normal, g.point
             given[k, 6:24], given[k, 24:42] = g.dpoint.ravel(), g.dnormal.ravel()
+        if overlapping:                # an edge on a face needs no EPA; the others ask coal's
+            epa = kernels.face_contacts(self._const, self._work, overlapping)
+            for k, pair in enumerate(self.facet_pairs):
+                if (epa >> k) & 1:
+                    row = contacts[k]
+                    touching = pair.collide_into(R5s[k], p5s[k], precise, row)
+                    row[kernels.C_MODE] = kernels.MODE_CYLINDER if touching else kernels.MODE_NONE
 
-    def _remember_separation(self, k: int, pair: FacetPair, R5: np.ndarray, p5: np.ndarray) -> None:
-        """Keep the distance bound coal found for a pair it found apart, with the C5 facet's pose."""
-        res = pair.result
+    def _remember_separation(self, k: int, res, R5: np.ndarray, p5: np.ndarray) -> None:
+        """Keep the distance bound coal found for a pair it found apart (its collision result
+        ``res``), with the C5 facet's pose."""
         if not res.isCollision() and res.distance_lower_bound > 0.0:
             sep = self._sep[k]
             sep[0] = res.distance_lower_bound
