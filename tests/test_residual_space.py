@@ -6,7 +6,6 @@ only in one phase of the record found. Short records of the benchmark's own gene
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 

@@ -175,11 +175,11 @@ def test_packed_constants_are_live(params):
         np.testing.assert_array_equal(seg.wrench(R, p), w0)
 
 
-def test_an_edge_on_a_face_needs_no_epa(params, monkeypatch):
+def test_a_rim_on_a_face_needs_no_epa(params, monkeypatch):
     """Cylinder pairs that coal's GJK finds overlapping: where one plate's rim lies on the other's
     face, kernels.face_contacts gives the contact rows that coal's EPA normal would have chosen,
-    so the wrench, residual and tangent are those of asking EPA every time (fast and precise), and
-    EPA was asked for few of the contacts."""
+    so the wrench, residual and tangent are those of asking EPA every time (fast and precise,
+    through deep contact), and between the 1.8 Nm equilibria EPA is never asked."""
     rng = np.random.default_rng(7)           # the walk of test_separation_bounds_change_no_wrench
     seg = Segment(params)
     walk = _walk(seg, rng, 1200)

@@ -335,7 +335,7 @@ class Segment:
             row[kernels.C_W5:kernels.C_W5 + 3] = g.witness_C5
             given[k, 0:3], given[k, 3:6] = g.normal, g.point
             given[k, 6:24], given[k, 24:42] = g.dpoint.ravel(), g.dnormal.ravel()
-        if overlapping:                # an edge on a face needs no EPA; the others ask coal's
+        if overlapping:                # a rim on a face needs no EPA; the others ask coal's
             epa = kernels.face_contacts(self._const, self._work, overlapping)
             for k, pair in enumerate(self.facet_pairs):
                 if (epa >> k) & 1:
