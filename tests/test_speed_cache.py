@@ -203,8 +203,10 @@ def test_a_rim_on_a_face_needs_no_epa(params, monkeypatch):
                 return f(*a, **k)
             setattr(pair, name, counted)
     fast = run()
-    with monkeypatch.context() as m:
-        m.setattr(kernels, "face_contacts", lambda c, wk, todo: todo)     # every overlap to EPA
+    with monkeypatch.context() as m:           # as before: EPA for every pair not proven apart
+        m.setattr(kernels, "face_contacts", lambda c, wk, todo: todo)
+        for pair in seg.facet_pairs:
+            m.setattr(pair, "overlaps", lambda *a: True)
         ref = run()
     for a, b in zip(fast, ref):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(1.0, np.abs(b).max()))
@@ -217,3 +219,27 @@ def test_a_rim_on_a_face_needs_no_epa(params, monkeypatch):
         seg.wrench(*seg.pose_from_q(ext + s * (flx - ext)))
         touching += int(np.any(seg._fac_out[:, kernels.O_F] > 0.0))
     assert touching > 10 and calls["collide_into"] == 0, (touching, calls)
+
+
+# K5 in K6 (thesis parameter set) at one sample of the lockstep pure_moment_lateral run at 0.1 Hz:
+# the left facets 0.62 um into each other
+JUST_TOUCHING_R = [[0.9950495233063659, 0.029704676925613044, -0.09483711476272874],
+                   [-0.03457952012186231, 0.9981414166225818, -0.050179370370772775],
+                   [0.09317029009247398, 0.05321038048548818, 0.9942273142761034]]
+JUST_TOUCHING_P = [-0.0032400786770483505, -0.0003727498138419727, 0.017300279866908606]
+
+
+def test_plates_just_touching_are_not_taken_apart_by_gjk_alone():
+    """Coal's GJK alone at the HIL's 1e-8 m tolerance answered "apart" (distance bound 6e-9 m)
+    for plates 0.62 um into each other, where its EPA finds the contact: a pair GJK does not
+    prove apart by more than its tolerance still gets its contact, and the wrench is that of
+    asking EPA (it differed by 6e-4 N, and the run's largest rendering error went from 0.077 to
+    0.112 deg)."""
+    from vertebra_model.parameters import load_params
+    R, p = np.array(JUST_TOUCHING_R), np.array(JUST_TOUCHING_P)
+    seg, ref = Segment(load_params("de_jager_1996")), Segment(load_params("de_jager_1996"))
+    for pair in ref.facet_pairs:
+        pair.overlaps = lambda *a: True
+    w = seg.wrench(R, p)
+    assert -7e-7 < seg._gaps[0] < -5e-7 and seg._fac_out[0, kernels.O_F] > 0.0
+    np.testing.assert_allclose(w, ref.wrench(R, p), rtol=0, atol=1e-12)

@@ -202,13 +202,16 @@ class FacetPair:
         return True
 
     def overlaps(self, R5: np.ndarray, p5: np.ndarray, precise: bool) -> bool:
-        """coal's GJK alone at the world pose (R5, p5) of the C5 facet: do the shapes overlap
-        (``overlap_result`` keeps the distance bound where not). The cylinders' edge-on-face
-        depth then needs no EPA (:func:`vertebra_model.kernels.face_contacts`)."""
+        """coal's GJK alone at the world pose (R5, p5) of the C5 facet: may the shapes overlap?
+        False only where GJK proves them apart by more than its tolerance (``overlap_result``
+        keeps the distance bound): within it, GJK alone answered "apart" for plates 0.6 um into
+        each other, which coal's EPA finds. A rim on a face then needs no EPA
+        (:func:`vertebra_model.kernels.face_contacts`)."""
         tf5, res = self.tf5, self.overlap_result
+        req = self.overlap_request[0 if precise else 1]
         tf5.setTransform(R5, p5)
         res.clear()
-        return bool(self.collide(tf5, self.tf6, self.overlap_request[0 if precise else 1], res))
+        return bool(self.collide(tf5, self.tf6, req, res)) or res.distance_lower_bound <= req.gjk_tolerance
 
     def contact(self, R_J: np.ndarray, p_J: np.ndarray) -> ContactGeometry | None:
         """Full contact geometry at the world pose (R_J, p_J) of joint frame J; None if apart."""

@@ -342,6 +342,8 @@ class Segment:
                     row = contacts[k]
                     touching = pair.collide_into(R5s[k], p5s[k], precise, row)
                     row[kernels.C_MODE] = kernels.MODE_CYLINDER if touching else kernels.MODE_NONE
+                    if not touching:
+                        self._remember_separation(k, pair.result, R5s[k], p5s[k])
 
     def _remember_separation(self, k: int, res, R5: np.ndarray, p5: np.ndarray) -> None:
         """Keep the distance bound coal found for a pair it found apart (its collision result
