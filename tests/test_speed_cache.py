@@ -229,7 +229,7 @@ JUST_TOUCHING_R = [[0.9950495233063659, 0.029704676925613044, -0.094837114762728
 JUST_TOUCHING_P = [-0.0032400786770483505, -0.0003727498138419727, 0.017300279866908606]
 
 
-def test_plates_just_touching_are_not_taken_apart_by_gjk_alone():
+def test_plates_just_touching_are_not_taken_apart_by_gjk_alone(monkeypatch):
     """Coal's GJK alone at the HIL's 1e-8 m tolerance answered "apart" (distance bound 6e-9 m)
     for plates 0.62 um into each other, where its EPA finds the contact: a pair GJK does not
     prove apart by more than its tolerance still gets its contact, and the wrench is that of
@@ -238,8 +238,9 @@ def test_plates_just_touching_are_not_taken_apart_by_gjk_alone():
     from vertebra_model.parameters import load_params
     R, p = np.array(JUST_TOUCHING_R), np.array(JUST_TOUCHING_P)
     seg, ref = Segment(load_params("de_jager_1996")), Segment(load_params("de_jager_1996"))
-    for pair in ref.facet_pairs:
-        pair.overlaps = lambda *a: True
     w = seg.wrench(R, p)
     assert -7e-7 < seg._gaps[0] < -5e-7 and seg._fac_out[0, kernels.O_F] > 0.0
+    for pair in ref.facet_pairs:               # as before: EPA for every pair not proven apart
+        monkeypatch.setattr(pair, "overlaps", lambda *a: True)
+    monkeypatch.setattr(kernels, "face_contacts", lambda c, wk, todo: todo)
     np.testing.assert_allclose(w, ref.wrench(R, p), rtol=0, atol=1e-12)
