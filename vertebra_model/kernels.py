@@ -353,18 +353,15 @@ FACE_TIE_M = 1e-7
 
 
 @njit(cache=True)
-def _rim_on_face(R, t, g, edge5):
-    """One candidate of :func:`cylinder_contact` at the joint pose (R, t), geometry row g: C5's rim
-    on C6's face (``edge5``) or C6's rim on C5's face. Returns (depth [m]: how far the deepest
-    rim point lies below the face, i.e. the shapes' overlap along the face normal; margin [m]:
-    the face's radius less that point's distance from the face's axis (negative: not over the
-    face); the force direction on C5; the rim point)."""
-    R5 = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            R5[i, j] = R[i, 0] * g[G_RJ5 + j] + R[i, 1] * g[G_RJ5 + 3 + j] + R[i, 2] * g[G_RJ5 + 6 + j]
-    p5 = mat_vec(R, g[G_PJ5:G_PJ5 + 3]) + t
-    a5 = g[G_S5] * R5[:, 2]
+def _rim_on_face(f, g, edge5):
+    """One candidate of :func:`cylinder_contact` at the C5 facet pose of the facet row f (R5
+    row-major 0:9, p5 9:12, :func:`_facet_poses_into`), geometry row g: C5's rim on C6's face
+    (``edge5``) or C6's rim on C5's face. Returns (depth [m]: how far the deepest rim point lies
+    below the face, i.e. the shapes' overlap along the face normal; margin [m]: the face's
+    radius less that point's distance from the face's axis (negative: not over the face); the
+    force direction on C5; the rim point)."""
+    p5 = f[9:12]
+    a5 = g[G_S5] * np.array([f[2], f[5], f[8]])
     a6 = g[G_S6] * np.array([g[G_R6 + 2], g[G_R6 + 5], g[G_R6 + 8]])
     face5 = p5 + g[G_H5] * a5
     face6 = g[G_P6:G_P6 + 3] + g[G_H6] * a6
@@ -395,13 +392,13 @@ def face_contacts(c, wk, todo):
     n_l, n_f = int(c[0, 0]), int(c[0, 1])
     geo = constants(c)[12]
     views = scratch(wk, n_l, n_f)
-    R, t, contacts = views[0], views[1], views[5]
+    rows, contacts = views[3], views[5]
     left = 0
     for k in range(n_f):
         if not (todo >> k) & 1:
             continue
-        d5, m5, f5, e5 = _rim_on_face(R, t, geo[k], True)
-        d6, m6, f6, e6 = _rim_on_face(R, t, geo[k], False)
+        d5, m5, f5, e5 = _rim_on_face(rows[k], geo[k], True)
+        d6, m6, f6, e6 = _rim_on_face(rows[k], geo[k], False)
         if d6 < d5:
             d5, m5, f5, e5, d6 = d6, m6, f6, e6, d5
         if not (0.0 < d5 <= min(m5, geo[k, G_H5], geo[k, G_H6]) and d6 - d5 > FACE_TIE_M):
