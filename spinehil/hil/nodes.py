@@ -161,10 +161,8 @@ class RigNode:
 
     period = 1e-3
     inputs = ("valves",)             # streams it consumes (on_<stream>) and produces
-    outputs = ("sensors",)
-    wake = ()                        # valves: applied at the next sample
-
     outputs = ("sensors", "event")
+    wake = ()                        # valves: applied at the next sample
 
     def __init__(self, rig, codec: Codec, valve_deadline: float = DEADLINE_S):
         self.rig, self.codec = rig, codec.for_source("rig")

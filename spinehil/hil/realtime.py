@@ -117,6 +117,8 @@ class Loop:
         self.superseded = 0
         self.max_gap = 0.0
         self.max_put = 0.0             # the longest put [s] (a blocked one: congestion downstream)
+        self.put_s = 0.0               # all puts together [s], and how many
+        self.puts = 0
         self.max_handle = 0.0          # the longest a node took over one message [s]
         self.t_prev = None
 
@@ -132,7 +134,10 @@ class Loop:
             if pub is not None:
                 t = time.perf_counter()
                 pub.put(payload)
-                self.max_put = max(self.max_put, time.perf_counter() - t)
+                dt = time.perf_counter() - t
+                self.max_put = max(self.max_put, dt)
+                self.put_s += dt
+                self.puts += 1
 
     def heartbeat(self, t: float) -> None:
         """Publish the heartbeat when it is due, every HEARTBEAT_S on average (a late one does not
@@ -567,6 +572,8 @@ def _run(a, sess, key: bytes, run_id: bytes) -> int:
     report = {"node": a.node, "ticks": loop.ticks, "wakes": loop.wakes, "overruns": loop.overruns,
               "superseded": loop.superseded,
               "max_tick_gap_ms": round(loop.max_gap * 1e3, 2), "max_put_ms": round(loop.max_put * 1e3, 2),
+              "mean_put_us": round(loop.put_s / max(1, loop.puts) * 1e6, 1),
+              "cpu_s": round(sum(os.times()[:2]), 2),
               "max_handle_ms": round(loop.max_handle * 1e3, 2),
               "accepted": node.inbox.accepted, "rejected": node.inbox.rejected,
               "reasons": node.inbox.reasons, **loop.counts(), "rt_priority": rt}
