@@ -69,7 +69,7 @@ from spinehil.core.files import write_atomic, write_text
 from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
                                    PUBLISHERS, Codec, Message, body_size, keys, layout, parse_run_id, schema,
                                    supervisor_watch_s)
-from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session
+from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session, wait_for_links
 
 # [s] the recorder's sleep between drains: its queues hold ~1 s of each stream, and each wake-up
 # of a niced process costs the 1 kHz loops CPU on a 2-core machine (docs/hil.md, Stalls)
@@ -1127,9 +1127,12 @@ def record(rig: str, out: str | Path, key: bytes | None = None, connect: list[st
     meta = {"rig": rig, **(metadata or {})}
     heart = Heartbeat(heartbeat_codec(key, run_id), heartbeat_period)
     with session(listen, connect, zenoh_mode, key) as sess:
+        wait_for_links(sess, len(connect or []))   # its subscriptions reach every publisher directly
         # the token on a session of its own, linked to the first endpoint (the supervisor's or
         # the router's) with the short lease; without an endpoint, on the recording session
         alive = token_session(connect[:1], zenoh_mode, key, lease_s) if connect else None
+        if alive is not None:
+            wait_for_links(alive, 1)
         rec = Recorder(path, meta, key=key, run_id=run_id, flush_interval=flush_interval, fsync=fsync,
                        queue_bound=queue)
         subs = [sess.declare_subscriber(k, zenoh.handlers.RingChannel(queue)) for k in stream_keys(rig)]
