@@ -236,6 +236,39 @@ def _a3(x):
 
 
 @njit(cache=True)
+def _rim_candidate(a5, a6, face5, face6, g, edge5):
+    """One face of a cylinder pair as the penetrated one (2.3.2): C5's rim on C6's face
+    (``edge5``) or C6's rim on C5's face. a5, a6: the plates' axes, scaled by their sides (3-tuples);
+    face5, face6: their facing face centres [m]; g: the pair's geometry row.
+    Returns (m: the direction in the penetrating plate's face plane towards the other plate,
+    |m|, that face's centre, its radius [m], the force direction on C5 (the penetrated face's
+    normal), e: the deepest rim point [m], depth [m]: how far e lies below the penetrated face
+    (eq. 2.4, u = c^T n2 + r1 sin(alpha)), e's squared distance from the penetrated face's axis
+    [m^2] and that face's radius [m])."""
+    c56 = a6[0] * a5[0] + a6[1] * a5[1] + a6[2] * a5[2]
+    if edge5:
+        m = (-a6[0] + c56 * a5[0], -a6[1] + c56 * a5[1], -a6[2] + c56 * a5[2])   # towards C6 in C5's face plane
+        own, radius = face5, g[G_R5]
+        other, oa, other_radius = face6, a6, g[G_RR6]
+        fd = a6                                         # C6's face normal is fixed
+    else:
+        m = (-a5[0] + c56 * a6[0], -a5[1] + c56 * a6[1], -a5[2] + c56 * a6[2])   # towards C5 in C6's face plane
+        own, radius = face6, g[G_RR6]
+        other, oa, other_radius = face5, a5, g[G_R5]
+        fd = (-a5[0], -a5[1], -a5[2])
+    sm = math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    if sm > 1e-12:
+        e = (own[0] + radius * m[0] / sm, own[1] + radius * m[1] / sm, own[2] + radius * m[2] / sm)
+    else:
+        e = own
+    d = (e[0] - other[0], e[1] - other[1], e[2] - other[2])
+    dd = d[0] * oa[0] + d[1] * oa[1] + d[2] * oa[2]
+    lat = (d[0] - dd * oa[0], d[1] - dd * oa[1], d[2] - dd * oa[2])
+    depth = ((other[0] - e[0]) * oa[0] + (other[1] - e[1]) * oa[1] + (other[2] - e[2]) * oa[2])
+    return m, sm, own, radius, fd, e, depth, lat[0] * lat[0] + lat[1] * lat[1] + lat[2] * lat[2], other_radius
+
+
+@njit(cache=True)
 def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
     """Force direction, depth, blended point and derivatives of one cylinder pair (2.3.2).
 
@@ -278,29 +311,10 @@ def cylinder_contact(R, t, geo, normal, depth, witness, C, tangent=True):
     n = _t3(normal)
     edge5 = (abs(n[0] * a6[0] + n[1] * a6[1] + n[2] * a6[2])
              >= abs(n[0] * a5[0] + n[1] * a5[1] + n[2] * a5[2]))
-    if edge5:                                           # C5's edge on C6's face
-        m = (-a6[0] + c56 * a5[0], -a6[1] + c56 * a5[1], -a6[2] + c56 * a5[2])   # towards C6 in C5's face plane
-        own, radius = face5, geo[G_R5]
-        other, oa, other_radius = face6, a6, geo[G_RR6]
-        fd = a6                                         # C6's face normal is fixed
-    else:                                               # C6's edge on C5's face
-        m = (-a5[0] + c56 * a6[0], -a5[1] + c56 * a6[1], -a5[2] + c56 * a6[2])   # towards C5 in C6's face plane
-        own, radius = face6, geo[G_RR6]
-        other, oa, other_radius = face5, a5, geo[G_R5]
-        fd = (-a5[0], -a5[1], -a5[2])
-    # eq. 2.4 at the deepest rim point e, if it lies over the other face
-    sm = math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
-    if sm > 1e-12:
-        e = (own[0] + radius * m[0] / sm, own[1] + radius * m[1] / sm, own[2] + radius * m[2] / sm)
-    else:
-        e = own
-    d = (e[0] - other[0], e[1] - other[1], e[2] - other[2])
-    dd = d[0] * oa[0] + d[1] * oa[1] + d[2] * oa[2]
-    lat = (d[0] - dd * oa[0], d[1] - dd * oa[1], d[2] - dd * oa[2])
+    m, sm, own, radius, fd, e, u, lat2, other_radius = _rim_candidate(a5, a6, face5, face6, geo, edge5)
     force_dir = _a3(fd)
-    if lat[0] * lat[0] + lat[1] * lat[1] + lat[2] * lat[2] <= other_radius * other_radius:
-        depth = ((other[0] - e[0]) * oa[0] + (other[1] - e[1]) * oa[1]
-                 + (other[2] - e[2]) * oa[2])                # below the penetrated face
+    if lat2 <= other_radius * other_radius:             # eq. 2.4 at the deepest rim point, over the face
+        depth = u
         witness = _a3(e)
         depth_normal = force_dir
     else:
@@ -354,27 +368,17 @@ FACE_TIE_M = 1e-7
 
 @njit(cache=True)
 def _rim_on_face(f, g, edge5):
-    """One candidate of :func:`cylinder_contact` at the C5 facet pose of the facet row f (R5
-    row-major 0:9, p5 9:12, :func:`_facet_poses_into`), geometry row g: C5's rim on C6's face
-    (``edge5``) or C6's rim on C5's face. Returns (depth [m]: how far the deepest rim point lies
-    below the face, i.e. the shapes' overlap along the face normal; margin [m]: the face's
-    radius less that point's distance from the face's axis (negative: not over the face); the
-    force direction on C5; the rim point)."""
-    p5 = f[9:12]
-    a5 = g[G_S5] * np.array([f[2], f[5], f[8]])
-    a6 = g[G_S6] * np.array([g[G_R6 + 2], g[G_R6 + 5], g[G_R6 + 8]])
-    face5 = p5 + g[G_H5] * a5
-    face6 = g[G_P6:G_P6 + 3] + g[G_H6] * a6
-    c56 = dot3(a5, a6)
-    if edge5:
-        m, own, radius, other, oa, other_radius, fd = -a6 + c56 * a5, face5, g[G_R5], face6, a6, g[G_RR6], a6
-    else:
-        m, own, radius, other, oa, other_radius, fd = -a5 + c56 * a6, face6, g[G_RR6], face5, a5, g[G_R5], -a5
-    sm = math.sqrt(dot3(m, m))
-    e = own + radius * m / sm if sm > 1e-12 else own.copy()
-    d = e - other
-    lat = d - dot3(d, oa) * oa
-    return -dot3(d, oa), other_radius - math.sqrt(dot3(lat, lat)), fd, e
+    """:func:`_rim_candidate` at the C5 facet pose of the facet row f (R5 row-major 0:9, p5
+    9:12, :func:`_facet_poses_into`), geometry row g. Returns (depth [m]: the shapes' overlap
+    along the face normal; margin [m]: the face's radius less the rim point's distance from the
+    face's axis (negative: not over the face); the force direction on C5; the rim point)."""
+    s5, s6, h5, h6 = g[G_S5], g[G_S6], g[G_H5], g[G_H6]
+    a5 = (s5 * f[2], s5 * f[5], s5 * f[8])
+    a6 = (s6 * g[G_R6 + 2], s6 * g[G_R6 + 5], s6 * g[G_R6 + 8])
+    face5 = (f[9] + h5 * a5[0], f[10] + h5 * a5[1], f[11] + h5 * a5[2])
+    face6 = (g[G_P6] + h6 * a6[0], g[G_P6 + 1] + h6 * a6[1], g[G_P6 + 2] + h6 * a6[2])
+    _, _, _, _, fd, e, depth, lat2, other_radius = _rim_candidate(a5, a6, face5, face6, g, edge5)
+    return depth, other_radius - math.sqrt(lat2), fd, e
 
 
 @njit(cache=True)
