@@ -2,6 +2,9 @@
 floods, the rig's own hold, e-stops, stalled processes, the run's outcome and Zenoh's transport
 authentication. Each test fails without the mechanism it names."""
 
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -291,3 +294,37 @@ def test_a_process_waits_for_its_links_and_says_when_one_is_missing(capsys):
     finally:
         member.close()
         hub.close()
+
+
+_COUNT_RX_THREADS = """
+import os, time
+from spinehil.hil.launcher import free_port
+from spinehil.hil.transport import session
+ep = f"tcp/127.0.0.1:{free_port()}"
+a = session([ep])
+b = session(None, [ep])
+sub = a.declare_subscriber("spinehil/test/rx", lambda s: None)
+time.sleep(0.3)
+for _ in range(50):
+    b.put("spinehil/test/rx", b"x")
+    time.sleep(0.002)
+time.sleep(0.2)
+names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+print(sum(n.startswith("rx-") for n in names), flush=True)
+a.close()
+b.close()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="counts threads in /proc")
+def test_zenoh_receives_on_one_thread_unless_the_environment_says_otherwise():
+    """transport.ZENOH_RUNTIME: a process's sessions receive on one thread (Zenoh's default is
+    two, which on two cores hand samples to each other); a ZENOH_RUNTIME of the user's stands."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+
+    def rx_threads(extra):
+        out = subprocess.run([sys.executable, "-c", _COUNT_RX_THREADS], env={**env, **extra},
+                             capture_output=True, text=True, timeout=60, check=True)
+        return int(out.stdout.split()[-1])
+    assert rx_threads({}) == 1
+    assert rx_threads({"ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}) == 3

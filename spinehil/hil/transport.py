@@ -35,6 +35,13 @@ from spinehil.core.errors import InputError
 
 DEFAULT_PORT = 7447
 ZENOH_MODES = ("peer", "client", "router")
+# Zenoh's tokio runtimes (its ZENOH_RUNTIME variable, read when a process's first session
+# opens): its receiving runtime on one worker thread instead of two. With two, a sample read
+# on one thread was often handed to the other; on a 2-core machine each hand-over is a
+# wake-up that costs CPU and waits for a core. Between two bare processes on this machine a
+# 1 kHz subscriber's CPU fell by about a fifth and the delivery latency by a quarter
+# (docs/hil.md, "Zenoh's receiving threads"). A ZENOH_RUNTIME set by the user stands.
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 
 
 ZENOH_USER = "spinehil"
@@ -65,10 +72,12 @@ def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = No
     (:func:`zenoh_credentials`). ``lease_s`` [s]: the session's link lease (Zenoh's default
     10 s when None): the peers close their link to this session, and drop its liveliness
     tokens, when they hear nothing from it, data or keep-alive (four a lease, sent by Zenoh's
-    own threads), for that long; so a stopped process's token goes as a killed one's does."""
+    own threads), for that long; so a stopped process's token goes as a killed one's does.
+    Sets Zenoh's runtime to :data:`ZENOH_RUNTIME` where the environment sets none."""
     import zenoh
     if mode not in ZENOH_MODES:
         raise InputError(f"zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)     # before the first session opens
     if mode == "client" and not connect:
         raise InputError("zenoh mode client: give the router's endpoint (--connect tcp/HOST:PORT)")
     conf = zenoh.Config()
