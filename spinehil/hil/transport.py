@@ -38,7 +38,7 @@ ZENOH_MODES = ("peer", "client", "router")
 # Zenoh's tokio runtimes (its ZENOH_RUNTIME variable, read when a process's first session
 # opens): its receiving runtime on one worker thread instead of two. With two, a sample read
 # on one thread was often handed to the other; on a 2-core machine each hand-over is a
-# wake-up that costs CPU and waits for a core. Between two bare processes on this machine a
+# wake-up that costs CPU and waits for a core. Between two bare processes on a 2-core machine a
 # 1 kHz subscriber's CPU fell by about a fifth and the delivery latency by a quarter
 # (docs/hil.md, "Zenoh's receiving threads"). A ZENOH_RUNTIME set by the user stands.
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
