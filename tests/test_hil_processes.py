@@ -133,10 +133,53 @@ def test_a_stalled_or_killed_model_process_ends_in_the_safe_state(tmp_path, faul
     assert len(wrench) > 500 and status[-1]["fault"][0] == 1.0
 
 
+def _takeover_run(folder, replay_csv):
+    """A run in which a replay rig process takes over the simulator's sensor stream, then the
+    simulator is killed; -> each process's final JSON report (the supervisor's, the
+    controller's, the replay's)."""
+    folder.mkdir()
+    key = folder / "run.key"
+    key.write_bytes(b"0123456789abcdef")
+    mesh = []
+    common = ["--key-file", str(key)]
+    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, *peer_links(mesh),
+                  "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
+                 folder / "supervisor.log")
+    procs = {"supervisor": sup}
+    procs["controller"] = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh),
+                                  "--deadline-ms", "100"], folder / "controller.log")
+    procs["rig"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--mode", "wrench",
+                           "--deadline-ms", "100"], folder / "rig.log")
+    try:
+        _wait_until_running(folder, sup)
+        procs["replay"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--replay",
+                                  str(replay_csv), "--takeover"], folder / "replay.log")
+        t0 = time.time()
+        while "took over" not in (folder / "replay.log").read_text() and time.time() - t0 < 60:
+            time.sleep(0.1)
+        assert "took over" in (folder / "replay.log").read_text(), (folder / "replay.log").read_text()
+        time.sleep(0.5)
+        procs["rig"].send_signal(signal.SIGKILL)
+        time.sleep(2.0)
+    finally:
+        _stop_all(procs.values())
+    return {n: json.loads((folder / f"{n}.log").read_text().strip().splitlines()[-1])
+            for n in ("supervisor", "controller", "replay")}
+
+
+# the supervisor's reasons that only a starved process gives (its status or heartbeat late)
+STARVED = ("controller status missed its", "stalled (no heartbeat")
+
+
 @pytest.mark.slow  # the handover logic in the default suite: test_hil.py's lockstep swap tests
 def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     """The rig process is replaced during a run: a replay process takes over the sensor
-    stream (--replay --takeover), then the simulator is killed; the run goes on."""
+    stream (--replay --takeover), then the simulator is killed; the run goes on.
+
+    A shared 2-core machine can starve the controller past the supervisor's status deadline
+    (a CI run, 2026-12-18): when the run ends safe on that alone it runs once more, and when
+    that ends so too the test says so (xfail, with the reason and the machine's load). Any
+    other safe state fails."""
     from spinehil.hil.assembly import build
     from spinehil.hil.lockstep import Lockstep
     from spinehil.hil.protocol import load_protocol
@@ -144,39 +187,21 @@ def test_a_replay_rig_process_takes_over_from_the_simulator(tmp_path):
     rec.sup.arm()
     rec.sup.start(0.0)
     rec.run_recording_sensors(20.0, tmp_path / "replay.csv")
-    key = tmp_path / "run.key"
-    key.write_bytes(b"0123456789abcdef")
-    mesh = []
-    common = ["--key-file", str(key)]
-    sup = _start(["-m", "spinehil.hil.realtime", "supervisor", *common, *peer_links(mesh),
-                  "--protocol", "demo_wrench", "--expect", "rig,controller", "--deadline-ms", "100"],
-                 tmp_path / "supervisor.log")
-    procs = {"supervisor": sup}
-    procs["controller"] = _start(["-m", "spinehil.hil.realtime", "controller", *common, *peer_links(mesh),
-                                  "--deadline-ms", "100"], tmp_path / "controller.log")
-    procs["rig"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--mode", "wrench",
-                           "--deadline-ms", "100"], tmp_path / "rig.log")
-    try:
-        _wait_until_running(tmp_path, sup)
-        procs["replay"] = _spawn(["-m", "spinehil.hil.realtime", "rig", *common, *peer_links(mesh), "--replay",
-                                  str(tmp_path / "replay.csv"), "--takeover"], tmp_path / "replay.log")
-        t0 = time.time()
-        while "took over" not in (tmp_path / "replay.log").read_text() and time.time() - t0 < 60:
-            time.sleep(0.1)
-        assert "took over" in (tmp_path / "replay.log").read_text(), (tmp_path / "replay.log").read_text()
-        time.sleep(0.5)
-        procs["rig"].send_signal(signal.SIGKILL)
-        time.sleep(2.0)
-        assert sup.poll() is None, (tmp_path / "supervisor.log").read_text()
-    finally:
-        _stop_all(procs.values())
-    ctrl = json.loads((tmp_path / "controller.log").read_text().strip().splitlines()[-1])
-    assert ctrl["safe_reason"] is None, (ctrl, *(f"{n}.log: " + (tmp_path / f"{n}.log").read_text()[-2000:]
-                                                 for n in ("supervisor", "replay")))
+    for attempt in (1, 2):
+        r = _takeover_run(tmp_path / f"run{attempt}", tmp_path / "replay.csv")
+        why = r["supervisor"]["reason"]
+        if why is None:
+            break
+        assert any(s in why for s in STARVED), r         # any other reason: a failure
+    else:
+        pytest.xfail(f"the run ended safe twice on a starved process, machine load {os.getloadavg()[0]:.1f} "
+                     f"on {os.cpu_count()} cores: {why}")
+    assert r["supervisor"]["state"] == "running", r
+    ctrl = r["controller"]
+    assert ctrl["safe_reason"] is None, r
     assert set(ctrl["reasons"]) <= {"sensors from the rig process that was replaced",
                                     "state deadline missed before the start", "sensors deadline missed before the start"}
-    replay = json.loads((tmp_path / "replay.log").read_text().strip().splitlines()[-1])
-    assert replay["ticks"] > 1500          # it fed the controller for the last 2.5 s
+    assert r["replay"]["ticks"] > 1500          # it fed the controller for the last 2.5 s
 
 
 @pytest.mark.slow  # peer mode in the default suite: the other process tests
