@@ -204,8 +204,9 @@ class ActuatorModel:
     # (s [m], increasing; p_offs [Pa]): the lowest measured pressure on the
     # unbuckled branch per stroke (4.3.1); below it g is extrapolated. None: p_range only.
     p_min_table: tuple[np.ndarray, np.ndarray] | None = None
-    # the force's hysteresis the residual analysis added (``[[augment]]`` effect "hysteresis" on
-    # the force channel): ((input "stroke" [m] | "pressure" [Pa], Dahl width, amplitude [N]), ...),
+    # the force's hysteresis identified (``[force_hysteresis]``, spinehil identify --hysteresis)
+    # or added by the residual analysis (``[[augment]]`` effect "hysteresis" on the force
+    # channel): ((input "stroke" [m] | "pressure" [Pa], Dahl width, amplitude [N]), ...),
     # Q = g(s, p) + amplitude z with dz/dx = (1 - z sgn dx) / width (spinehil residual); () none
     force_hysteresis: tuple = ()
     _grid: tuple | None = field(default=None, repr=False, compare=False)
@@ -375,6 +376,12 @@ class ActuatorModel:
             '"l2 [1/s]" = [' + ", ".join(repr(float(x)) for x in self.l[1]) + "]",
             '"l3 [bar]" = [' + ", ".join(repr(float(x) / 1e5) for x in self.l[2]) + "]",
         ]
+        pressure_terms = [(w, a) for inp, w, a in self.force_hysteresis if inp == "pressure"]
+        if pressure_terms:                     # the controller uses one (control_kernels.pack)
+            w, a = pressure_terms[-1]
+            lines += ["", "[force_hysteresis]",
+                      "# Q = g(s, p) + amplitude z, z the Dahl state of the pressure: dz/dp = (1 - z sgn dp) / width",
+                      f'"pressure_width [bar]" = {w / 1e5!r}', f'"amplitude [N]" = {float(a)!r}']
         write_text(path, "\n".join(lines) + "\n")
 
     @classmethod
@@ -427,7 +434,21 @@ class ActuatorModel:
                    get("volume", "dVds_coefficients", "area", vec=True),
                    get("volume", "V0", "volume"), u, k, l,
                    (get("force_polynomial", "p_min", "pressure"), get("force_polynomial", "p_max", "pressure")),
-                   p_min_table=p_min_table, force_hysteresis=_force_hysteresis(tree, where))
+                   p_min_table=p_min_table,
+                   force_hysteresis=_identified_hysteresis(tree, get, where) + _force_hysteresis(tree, where))
+
+
+def _identified_hysteresis(tree: dict, get, where: str) -> tuple:
+    """The force's pressure hysteresis ``spinehil identify --hysteresis`` found (section
+    ``[force_hysteresis]``: ``"pressure_width [bar]"``, ``"amplitude [N]"``), as a
+    :attr:`ActuatorModel.force_hysteresis` term; () without the section."""
+    if "force_hysteresis" not in tree:
+        return ()
+    w = get("force_hysteresis", "pressure_width", "pressure")
+    a = get("force_hysteresis", "amplitude", "force")
+    if not w > 0:
+        raise ParameterError(f"{where}: [force_hysteresis] 'pressure_width': must be > 0, got {w / 1e5} bar")
+    return (("pressure", float(w), float(a)),)
 
 
 def _force_hysteresis(tree: dict, where: str) -> tuple:

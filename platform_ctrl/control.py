@@ -374,8 +374,9 @@ class ImprovedController:
        corrects model error, hysteresis, spread and drift (an online
        re-identification of the force offset) without fighting transients;
        it stops integrating while the valve command saturates (anti-windup);
-    4. where the model has one (``ActuatorModel.force_hysteresis``: a residual-augmented
-       file's Dahl term in the pressure), the force's pressure hysteresis is expected in
+    4. where the model has one (``ActuatorModel.force_hysteresis``: the Dahl term in the
+       pressure that ``spinehil identify --hysteresis`` or a residual-augmented file gives),
+       the force's pressure hysteresis is expected in
        the force the pressure is aimed at, so the integral need not catch it up at every
        reversal (:func:`~platform_ctrl.control_kernels.improved_step`; docs/hil.md,
        "Rendering accuracy").

@@ -14,6 +14,11 @@ records into the controller's :class:`~platform_ctrl.actuator_model.ActuatorMode
   reference (falls). Fits: eqs. 4.31-4.33 per stroke and voltage
   (:func:`fit_step_response`), medians over the strokes as lookup tables over
   u (:func:`fit_step_tables`).
+* pressure hysteresis (not in the thesis), :func:`hysteresis_experiment`: at a
+  few strokes the PI's target pressure ramps up and down between two
+  pressures. Fit (:func:`analyse_hysteresis`): the force's Dahl hysteresis in
+  the pressure, Q = g(s, p) + a z(p), its width and amplitude, which the
+  improved controller compensates (``ActuatorModel.force_hysteresis``).
 
 The analysis reads channels only (``t``, ``u{i}``, ``p{i}``, ``s{i}``,
 ``Q{i}``; see :mod:`spinehil.core.channels`): simulated records and measured CSV
@@ -32,9 +37,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from numba import njit
 
 from platform_ctrl import data_path
 from platform_ctrl.actuator_model import S_SCALE_M, ActuatorModel, ForcePolynomial, _design
+from platform_ctrl.control_kernels import _dahl
 from platform_ctrl.signals import Measurement
 from spinehil.core.channels import read_csv, write_csv
 from spinehil.core.errors import InputError
@@ -48,6 +55,8 @@ PRESSURE_STEPS_PA = np.round(np.arange(25) * PRESSURE_STEP_PA, 6)     # 0 .. 4.8
 VOLTAGE_STEPS_V = np.round(3.4 + 0.2 * np.arange(16), 9)             # 3.4 .. 6.4 V (Table 4.3)
 U_REF_RISE_V = 2.0                         # reference before a pressure increase (Fig. 4.14)
 U_REF_FALL_V = 8.0                         # reference before a pressure decrease (Fig. 4.15)
+HYSTERESIS_STROKES_M = (-12e-3, -4e-3, 4e-3, 12e-3)   # the pressure-hysteresis experiment's strokes
+HYSTERESIS_P_PA = (1.2e5, 4.2e5)           # its ramps' ends: above the fold at these strokes
 
 # ------------------------------------------------------------------ assumptions of the fits
 # Thesis 3.6: the coil spring, c = 7 N/mm, pre-stressed to 251 N at s = 0
@@ -157,20 +166,27 @@ def psf_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 1.0,
     """
     strokes = stroke_grid() if strokes_m is None else np.asarray(strokes_m, float)
     steps = round(_check_positive("hold_s", hold_s) / SAMPLE_TIME_S)
+    return _pressure_program(make_bed, strokes, np.repeat(np.asarray(pressures_Pa, float), steps), pi,
+                             "p,s,F", csv_path, progress)
+
+
+def _pressure_program(make_bed: Callable, strokes: np.ndarray, targets_Pa: np.ndarray, pi: PressurePI | None,
+                      label: str, csv_path, progress) -> dict[str, np.ndarray]:
+    """At each stroke [m], the PI's target pressure [Pa] sample by sample (``targets_Pa``, one
+    per 1 ms sample), every actuator of the bed at once; the record's channels."""
     bed = make_bed()
     n = _bed_size(bed)
     ctl = pi or PressurePI(n)
-    rec = _Record(len(strokes) * len(pressures_Pa) * steps, n)
+    rec = _Record(len(strokes) * len(targets_Pa), n)
     meas = bed.measure()
-    for j, s in enumerate(bar(strokes, desc="p,s,F strokes", unit="stroke")):
+    for j, s in enumerate(bar(strokes, desc=f"{label} strokes", unit="stroke")):
         bed.set_stroke(s)
-        for p_target in pressures_Pa:
-            for _ in range(steps):
-                u = ctl(p_target, meas.p)
-                meas = bed.step(u)
-                rec.add(u, meas)
+        for p_target in targets_Pa:
+            u = ctl(p_target, meas.p)
+            meas = bed.step(u)
+            rec.add(u, meas)
         if progress:
-            progress(f"p,s,F: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(strokes)})")
+            progress(f"{label}: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(strokes)})")
     return rec.channels(csv_path)
 
 
@@ -210,6 +226,33 @@ def voltage_step_experiment(make_bed: Callable, strokes_m=None, hold_s: float = 
         if progress:
             progress(f"voltage steps: stroke {s * 1e3:+.1f} mm done ({j + 1}/{len(plan)})")
     return rec.channels(csv_path)
+
+
+def hysteresis_experiment(make_bed: Callable, strokes_m=HYSTERESIS_STROKES_M, p_low: float = HYSTERESIS_P_PA[0],
+                          p_high: float = HYSTERESIS_P_PA[1], ramp_s: float = 6.0, cycles: int = 2,
+                          settle_s: float = 1.0, pi: PressurePI | None = None,
+                          csv_path: str | Path | None = None,
+                          progress: Callable[[str], None] | None = None) -> dict[str, np.ndarray]:
+    """Pressure ramps at fixed strokes, for the force's pressure hysteresis; returns the record in SI.
+
+    At every stroke [m] the PI (:class:`PressurePI`) holds ``p_low`` [Pa] for ``settle_s`` [s],
+    then its target ramps to ``p_high`` and back, ``cycles`` times, each ramp ``ramp_s`` [s]
+    (default 3 bar in 6 s: slow enough that the PI follows within a few mbar, the valve and
+    hose lags being ~10 ms). The force then runs up one branch and down the other of its
+    hysteresis loop (:func:`analyse_hysteresis`). Not in the thesis, whose p,s,F steps only
+    rise. Channels as :func:`psf_experiment`.
+    """
+    strokes = np.asarray(strokes_m, float)
+    if not 0.0 <= p_low < p_high:
+        raise InputError(f"hysteresis experiment: need 0 <= p_low < p_high, got {p_low} and {p_high} Pa")
+    if not (isinstance(cycles, int) and cycles >= 1):
+        raise InputError(f"hysteresis experiment: cycles must be a positive integer, got {cycles!r}")
+    n_ramp = round(_check_positive("ramp_s", ramp_s) / SAMPLE_TIME_S)
+    n_settle = round(_check_positive("settle_s", settle_s) / SAMPLE_TIME_S)
+    ramp = np.arange(1, n_ramp + 1) / n_ramp
+    targets = np.concatenate([np.full(n_settle, p_low)]
+                             + [p_low + (p_high - p_low) * x for _ in range(cycles) for x in (ramp, 1.0 - ramp)])
+    return _pressure_program(make_bed, strokes, targets, pi, "pressure hysteresis", csv_path, progress)
 
 
 # ------------------------------------------------------------------ reading a record
@@ -621,6 +664,99 @@ def analyse_steps(data, i: int = 1) -> StepTables:
     return fit_step_tables(step_responses(r["t"], r["u"], r["p"], r["s"]))
 
 
+# ------------------------------------------------------------------ pressure hysteresis
+
+@njit(cache=True)
+def dahl_path(x, width):
+    """The Dahl state along a path x (z = 0 at its first sample), as the improved controller
+    updates it (:func:`platform_ctrl.control_kernels._dahl`: dz/dx = (1 - z sgn dx) / width)."""
+    z = np.zeros(len(x))
+    for k in range(1, len(x)):
+        z[k] = _dahl(z[k - 1], x[k] - x[k - 1], width)
+    return z
+
+
+def _centred_mean(x: np.ndarray, half: int) -> np.ndarray:
+    """Moving mean over 2 half + 1 samples, centred (no lag), shorter at the ends."""
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    k = np.arange(len(x))
+    lo, hi = np.maximum(k - half, 0), np.minimum(k + half + 1, len(x))
+    return (c[hi] - c[lo]) / (hi - lo)
+
+
+@dataclass
+class HysteresisFit:
+    """The force's pressure hysteresis of one actuator (:func:`analyse_hysteresis`)."""
+
+    width_Pa: float            # Dahl width of the pressure [Pa]
+    amplitude_N: float         # a in Q = g(s, p) + a z [N]
+    amplitude_by_stroke_N: list   # a fitted on each stroke alone, at the same width [N]
+    width_range_Pa: tuple      # the widths searched whose rms is within 1 % of the best [Pa]
+    rms_without_N: float       # rms of the force residual with no hysteresis term [N]
+    rms_with_N: float          # ... with it [N]
+    samples: int
+    strokes: int
+
+
+def analyse_hysteresis(data, force: ForcePolynomial, i: int = 1, widths_Pa=None, skip_s: float = 1.5,
+                       smooth_s: float = 0.01, stroke_jump_m: float = 1e-3) -> HysteresisFit:
+    """Width and amplitude of the force's Dahl hysteresis in the pressure, from a record of
+    pressure ramps at fixed strokes (:func:`hysteresis_experiment`, or any record of slow
+    pressure cycles at a few strokes).
+
+    Per stroke (a new one where the stroke jumps by more than ``stroke_jump_m`` [m]), the
+    first ``skip_s`` [s] dropped (the state's start is unknown), the residual
+    Q - g(s, p) of the identified force polynomial ``force`` is regressed on a quadratic in
+    p per stroke (what the polynomial misses locally) and a z(p), z the Dahl state of the
+    pressure; least squares for each width of ``widths_Pa`` (default 31 from 5 mbar to
+    0.5 bar, logarithmic), the width with the smallest residual kept. z is driven by the
+    pressure smoothed over +-``smooth_s`` [s] (centred): driven by the raw samples, their
+    noise moves z as it moves g(s, p), and the fit takes a wide, large term for the
+    sensor noise (the improved controller drives z by its smooth pressure reference).
+    """
+    r = actuator_record(data, i, "tpsQ")
+    widths = np.geomspace(5e2, 5e4, 31) if widths_Pa is None else np.asarray(widths_Pa, float)
+    if not (widths.size and np.all(np.isfinite(widths)) and np.all(widths > 0)):
+        raise InputError("pressure hysteresis: the widths must be positive numbers of Pa")
+    seg = _segments(r["s"], stroke_jump_m)
+    half = max(0, round(smooth_s / SAMPLE_TIME_S))
+    keep, p_smooth = np.zeros(len(seg), bool), np.empty(len(seg))
+    cols = []
+    for k in range(int(seg.max()) + 1):
+        m = seg == k
+        t_k, p_k = r["t"][m], r["p"][m]
+        keep[m] = t_k - t_k[0] > skip_s
+        p_smooth[m] = _centred_mean(p_k, half)
+        x = (r["p"] - p_k.mean()) / 1e5 * m
+        cols += [m.astype(float), x, x * x]
+    if int(keep.sum()) < MIN_SAMPLES:
+        raise InputError(f"pressure hysteresis: only {int(keep.sum())} samples after the first {skip_s:g} s "
+                         f"of each stroke; a record of slow pressure cycles needs at least {MIN_SAMPLES}")
+    if np.ptp(r["p"][keep]) < 5 * widths.max():      # z would not reach its branches
+        raise InputError(f"pressure hysteresis: the pressure spans {np.ptp(r['p'][keep]) / 1e5:.2f} bar, "
+                         f"less than five times the widest width searched ({widths.max() / 1e5:g} bar)")
+    y = (r["Q"] - force(r["s"], r["p"]))[keep]
+    base = np.column_stack(cols)[keep]
+    c0 = np.linalg.lstsq(base, y, rcond=None)[0]
+    rms0 = float(np.sqrt(np.mean((base @ c0 - y) ** 2)))
+    starts = [np.nonzero(seg == k)[0] for k in range(int(seg.max()) + 1)]
+    z_of = lambda w: np.concatenate([dahl_path(p_smooth[idx], float(w)) for idx in starts])[keep]
+    fits = []
+    for w in widths:
+        X = np.column_stack([base, z_of(w)])
+        c = np.linalg.lstsq(X, y, rcond=None)[0]
+        fits.append((float(np.sqrt(np.mean((y - X @ c) ** 2))), float(w), float(c[-1])))
+    rms, w, a = min(fits)
+    near = [f[1] for f in fits if f[0] <= 1.01 * rms]
+    z, stroke_of = z_of(w), seg[keep]
+    by_stroke = []
+    for k in range(len(starts)):
+        m = stroke_of == k
+        X = np.column_stack([base[m][:, 3 * k:3 * k + 3], z[m]])
+        by_stroke.append(float(np.linalg.lstsq(X, y[m], rcond=None)[0][-1]))
+    return HysteresisFit(w, a, by_stroke, (min(near), max(near)), rms0, rms, int(len(y)), len(starts))
+
+
 # ------------------------------------------------------------------ the model and its report
 
 @dataclass
@@ -631,16 +767,21 @@ class Identification:
     psf: PSFResult
     steps: StepTables
     report: dict
+    hysteresis: HysteresisFit | None = None
 
 
-def build_model(psf: PSFResult, steps: StepTables, name: str) -> ActuatorModel:
-    """The :class:`ActuatorModel` of one actuator from its two analyses."""
+def build_model(psf: PSFResult, steps: StepTables, name: str, hysteresis: HysteresisFit | None = None) -> ActuatorModel:
+    """The :class:`ActuatorModel` of one actuator from its two analyses (and its pressure
+    hysteresis, if identified: ``force_hysteresis``)."""
     s = np.array([ln.s for ln in psf.strokes])
     order = np.argsort(s)
     p_offs = np.array([ln.p_offs for ln in psf.strokes])
     model = ActuatorModel(name, psf.force, psf.dVds_coef, psf.V0, steps.u_grid, steps.k, steps.l,
                           psf.p_range, p_min_table=(s[order], p_offs[order]))
     model.fit_report = fit_report(psf, steps)
+    if hysteresis is not None:
+        model.force_hysteresis = (("pressure", hysteresis.width_Pa, hysteresis.amplitude_N),)
+        model.fit_report["pressure_hysteresis"] = hysteresis_report(hysteresis)
     return model
 
 
@@ -678,15 +819,36 @@ def fit_report(psf: PSFResult, steps: StepTables) -> dict:
     }
 
 
-def identify(psf_data, steps_data, i: int = 1, name: str | None = None, **options) -> Identification:
-    """Identify actuator i from a p,s,F record and a voltage-step record (dicts or Channels).
+def identify(psf_data, steps_data, i: int = 1, name: str | None = None, hysteresis_data=None,
+             **options) -> Identification:
+    """Identify actuator i from a p,s,F record and a voltage-step record (dicts or Channels),
+    and, given ``hysteresis_data`` (a record of :func:`hysteresis_experiment`), the force's
+    pressure hysteresis (:func:`analyse_hysteresis`, into ``model.force_hysteresis``).
 
     ``options`` go to :func:`analyse_psf` (degree, dvds_order, settling).
     """
-    psf = analyse_psf(psf_data, i, **options)
+    psf, hy = analyse_force(psf_data, i, hysteresis_data, **options)
     steps = analyse_steps(steps_data, i)
-    model = build_model(psf, steps, name or f"actuator {i}")
-    return Identification(model, psf, steps, model.fit_report)
+    model = build_model(psf, steps, name or f"actuator {i}", hy)
+    return Identification(model, psf, steps, model.fit_report, hy)
+
+
+def analyse_force(psf_data, i: int = 1, hysteresis_data=None, **options) -> tuple[PSFResult, HysteresisFit | None]:
+    """The p,s,F analysis (:func:`analyse_psf`, ``options``) and, given ``hysteresis_data``, the
+    pressure hysteresis about its force polynomial (:func:`analyse_hysteresis`). The polynomial
+    is the loop's centre, not its rising branch, although the staircase only rises: in each
+    1 s hold the PI's hunting (a few mbar) walks the truth's Dahl state back to within
+    0.1 of 0 (docs/actuator_notes.md, "Pressure hysteresis")."""
+    psf = analyse_psf(psf_data, i, **options)
+    return psf, None if hysteresis_data is None else analyse_hysteresis(hysteresis_data, psf.force, i)
+
+
+def hysteresis_report(hy: HysteresisFit) -> dict:
+    """The pressure-hysteresis fit with the unit in each key."""
+    return {"width_bar": hy.width_Pa / 1e5, "width_range_bar": [w / 1e5 for w in hy.width_range_Pa],
+            "amplitude_N": hy.amplitude_N, "amplitude_by_stroke_N": hy.amplitude_by_stroke_N,
+            "rms_without_N": hy.rms_without_N, "rms_with_N": hy.rms_with_N, "samples": hy.samples,
+            "strokes": hy.strokes}
 
 
 def table_4_2() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -772,4 +934,6 @@ def truth_comparison(ident: Identification, bed, i: int) -> dict:
         "steady_rise_vs_truth_max_mbar": float(np.max(np.abs(model.k[0] + model.k[2] - ss_rise)) / 100),
         "steady_fall_vs_truth_max_mbar": float(np.max(np.abs(model.l[2] - ss_fall)) / 100),
         "p_fold_truth_bar": [round(float(mu.fold_pressure(mp, ln.s)) / 1e5, 4) for ln in lines],
+        # the truth's braid hysteresis in the pressure (0 N with the effect off), Q = g + a z_p
+        "pressure_hysteresis_truth": {"amplitude_N": float(P[pl.I_HP]), "width_bar": float(P[pl.I_DPH]) / 1e5},
     }

@@ -678,6 +678,28 @@ def _truth_rows(comparisons: dict) -> list[str]:
     return rows
 
 
+def _hysteresis_rows(idents: dict, comparisons: dict | None = None) -> list[str]:
+    rows = [f"{'actuator':>8s} {'width [bar]':>11s} {'range [bar]':>13s} {'amplitude [N]':>13s} "
+            f"{'by stroke [N]':>13s} {'rms without/with [N]':>20s}" + (f" {'truth a [N], w [bar]':>20s}"
+                                                                    if comparisons else "")]
+    for i, ident in idents.items():
+        h = ident.report.get("pressure_hysteresis")
+        if h is None:
+            continue
+        row = (f"{i:8d} {h['width_bar']:11.3f} {h['width_range_bar'][0]:6.3f}-{h['width_range_bar'][1]:<6.3f} "
+               f"{h['amplitude_N']:13.2f} {min(h['amplitude_by_stroke_N']):6.2f}-{max(h['amplitude_by_stroke_N']):<6.2f} "
+               f"{h['rms_without_N']:9.2f}/{h['rms_with_N']:<10.2f}")
+        if comparisons:
+            tr = comparisons[i]["pressure_hysteresis_truth"]
+            row += f" {tr['amplitude_N']:9.2f}, {tr['width_bar']:<9.3f}"
+        rows.append(row)
+    return rows
+
+
+HYSTERESIS_LEGEND = (
+    "Pressure hysteresis (not in the thesis): Q = g(s, p) + a z, z the Dahl state of the pressure "
+    "(width w), fitted to pressure ramps at fixed strokes; range: the widths within 1 % of the best rms; "
+    "by stroke: a fitted on each stroke alone; rms of the force residual without and with the term.")
 FIT_LEGEND = (
     "Fits (thesis 4.3; Figure 4.11 reports max 10 N, 1 %): eq. 4.28 residuals over the settled points "
     "(mean force per pressure step); p_offs: lowest pressure on the linear branch, per stroke (min - max); "
@@ -712,16 +734,17 @@ def _actuators_in(data) -> list[int]:
 
 
 def _identify_files(args) -> int:
-    from platform_ctrl.identification import analyse_psf, analyse_steps, build_model
+    from platform_ctrl.identification import analyse_force, analyse_steps, build_model
     from spinehil.core.channels import read_csv
 
     psf_data = read_csv(args.data)
     steps_data = read_csv(args.steps_data) if args.steps_data else None
+    hy_data = read_csv(args.hysteresis_data) if args.hysteresis_data else None
     present = _actuators_in(psf_data)
     actuators = present if args.all else [args.actuator or (present[0] if present else 1)]
     idents, out = {}, Path(args.out)
     for i in actuators:
-        psf = analyse_psf(psf_data, i)
+        psf, hy = analyse_force(psf_data, i, hy_data)
         f = psf.force
         print(f"actuator {i} ({args.data}): eq. 4.28 degree {f.degree}, {len(f.exponents)} terms, "
               f"{int(psf.on_branch.sum())} settled points on {len(psf.strokes)} strokes: max error "
@@ -733,7 +756,11 @@ def _identify_files(args) -> int:
         if steps_data is None:
             continue
         steps = analyse_steps(steps_data, i)
-        model = build_model(psf, steps, f"actuator {i} ({Path(args.data).name})")
+        model = build_model(psf, steps, f"actuator {i} ({Path(args.data).name})", hy)
+        if hy is not None:
+            print(f"  pressure hysteresis: width {hy.width_Pa / 1e5:.3f} bar, amplitude {hy.amplitude_N:.2f} N "
+                  f"({min(hy.amplitude_by_stroke_N):.2f}-{max(hy.amplitude_by_stroke_N):.2f} by stroke), "
+                  f"force residual rms {hy.rms_without_N:.2f} -> {hy.rms_with_N:.2f} N")
         path = out / f"actuator_{i}.toml"
         model.save(path)
         idents[i] = model.fit_report
@@ -755,6 +782,10 @@ def cmd_identify(args) -> int:
         return _identify_table_4_2()
     if args.steps_data and not args.data:
         raise InputError("--steps-data needs the p,s,F record as well (--data)")
+    if args.hysteresis_data and not (args.data and args.steps_data):
+        raise InputError("--hysteresis-data needs the p,s,F and voltage-step records as well (--data, --steps-data)")
+    if args.hysteresis and args.data:
+        raise InputError("--hysteresis simulates the experiment; with measured records give --hysteresis-data")
     if args.data:
         return _identify_files(args)
     if args.actuator is not None and not 1 <= args.actuator <= 6:
@@ -789,11 +820,18 @@ def cmd_identify(args) -> int:
                                         opts["reset_s"], csv_path=out / "steps.csv" if save else None,
                                         progress=step)
     t_sim = psf["t"][-1] + steps["t"][-1]
+    hy = None
+    if args.hysteresis:
+        say(f"pressure hysteresis: {len(idn.HYSTERESIS_STROKES_M)} strokes x 2 cycles of "
+            f"{idn.HYSTERESIS_P_PA[0] / 1e5:g} <-> {idn.HYSTERESIS_P_PA[1] / 1e5:g} bar ramps")
+        hy = idn.hysteresis_experiment(make_bed, csv_path=out / "hysteresis.csv" if save else None, progress=step)
+        t_sim += hy["t"][-1]
     idents, comps = {}, {}
     bed = make_bed()
     for i in actuators:
         say(f"fitting actuator {i}")
-        idents[i] = idn.identify(psf, steps, i, name=f"actuator {i} (simulated rig, seed {args.seed})")
+        idents[i] = idn.identify(psf, steps, i, name=f"actuator {i} (simulated rig, seed {args.seed})",
+                                 hysteresis_data=hy)
         comps[i] = idn.truth_comparison(idents[i], bed, i)
     wall = time.perf_counter() - start
     paths = []
@@ -807,6 +845,9 @@ def cmd_identify(args) -> int:
     print("\n".join(_fit_rows(idents)))
     print(TRUTH_LEGEND)
     print("\n".join(_truth_rows(comps)))
+    if hy is not None:
+        print(HYSTERESIS_LEGEND)
+        print("\n".join(_hysteresis_rows(idents, comps)))
     for p in paths:
         print(f"written: {p}")
     report = {"settings": {**opts, "effects": args.effects, "seed": args.seed, "actuators": actuators,
@@ -1028,9 +1069,14 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--step-hold-s", type=float, default=None, help="voltage steps: hold per step [s] (1.5)")
     idf.add_argument("--strokes", type=int, default=None, help="strokes from +20 to -20 mm (21: 2 mm apart)")
     idf.add_argument("--quick", action="store_true", help="short version: 5 / 3 strokes, short holds")
-    idf.add_argument("--save-data", action="store_true", help="also write the records as psf.csv, steps.csv")
+    idf.add_argument("--save-data", action="store_true", help="also write the records as psf.csv, steps.csv (and hysteresis.csv)")
     idf.add_argument("--data", help="fit a measured p,s,F record (channel CSV) instead of simulating")
     idf.add_argument("--steps-data", help="with --data: the voltage-step record; writes the parameter file")
+    idf.add_argument("--hysteresis", action="store_true",
+                     help="also the force's pressure hysteresis: pressure ramps at 4 strokes (96 s simulated), "
+                          "the fit into each model file's [force_hysteresis] (the improved controller compensates it)")
+    idf.add_argument("--hysteresis-data", help="with --data and --steps-data: a record of pressure ramps at fixed "
+                                               "strokes, fitted as --hysteresis does")
     idf.add_argument("--table-4-2", action="store_true", help="fit the thesis's measured Table 4.2")
     idf.add_argument("--json", help="report file (default OUT/identification.json)")
     idf.set_defaults(func=cmd_identify)
@@ -1048,6 +1094,7 @@ EXAMPLES = {
     "solve": ["spinehil solve --load Fz=-49,My=1.8 --json flexion.json"],
     "bench": ["spinehil bench model", "spinehil bench control --short", "spinehil bench faults --json faults.json"],
     "identify": ["spinehil identify --quick", "spinehil identify --all --out identified/",
+                 "spinehil identify --all --hysteresis --out identified/",
                  "spinehil identify --data psf.csv --steps-data steps.csv --out identified/"],
     "residual": ["spinehil residual runs/demo/run.mcap --model actuator --report report/",
                  "spinehil residual record.csv --model vertebra --json residual.json"],

@@ -182,6 +182,78 @@ def test_testbed_builds_the_rigs_first_actuators():
         np.testing.assert_array_equal(TestBed(n, seed=4).P, six.P[:n])
 
 
+# ------------------------------------------------------------------ pressure hysteresis
+
+# the target: the identified term a z(p; w) leaves at most a fifth of the truth's term (rms along
+# the record) to the force loop's integral; with no hysteresis in the plant, at most a tenth of
+# the truth's amplitude is found
+HYSTERESIS_LEFT = 0.2
+
+
+def _hysteresis(effects):
+    from platform_ctrl.actuator_model import load_identified
+    make = lambda: TestBed(1, effects=effects, seed=0)
+    data = idn.hysteresis_experiment(make)
+    force = load_identified()[0].force          # identified on this rig (seed 0, every effect)
+    return data, idn.analyse_hysteresis(data, force, 1), make()
+
+
+def test_the_pressure_hysteresis_is_identified_from_pressure_ramps():
+    from platform_ctrl import plant as pl
+    data, fit, bed = _hysteresis(Effects.parse("all"))
+    a_true, w_true = bed.P[0][pl.I_HP], bed.P[0][pl.I_DPH]
+    assert a_true > 0 and fit.strokes == len(idn.HYSTERESIS_STROKES_M)
+    p = idn._centred_mean(data["p1"], 10)       # as smooth as the controller's pressure reference
+    true_term = a_true * idn.dahl_path(p, w_true)
+    found = fit.amplitude_N * idn.dahl_path(p, fit.width_Pa)
+    left = np.sqrt(np.mean((found - true_term) ** 2)) / np.sqrt(np.mean(true_term ** 2))
+    assert left < HYSTERESIS_LEFT, (fit, a_true, w_true / 1e5)
+    assert fit.rms_with_N < fit.rms_without_N
+    assert fit.width_range_Pa[0] <= fit.width_Pa <= fit.width_range_Pa[1]
+
+
+def test_no_pressure_hysteresis_is_found_where_the_plant_has_none():
+    from platform_ctrl import plant as pl
+    _, fit, bed = _hysteresis(Effects.parse("all,-hysteresis"))
+    a_declared = TestBed(1, effects=Effects.parse("all"), seed=0).P[0][pl.I_HP]
+    assert bed.P[0][pl.I_HP] == 0.0
+    assert abs(fit.amplitude_N) < 0.1 * a_declared, fit
+
+
+def test_the_identified_hysteresis_goes_through_the_model_file_to_the_controller(ideal, tmp_path):
+    from platform_ctrl.control_kernels import pack
+    m = ideal[0].model
+    plain = tmp_path / "plain.toml"
+    m.save(plain)
+    assert ActuatorModel.load(plain).force_hysteresis == () and "[force_hysteresis]" not in plain.read_text()
+    m2 = ActuatorModel.load(plain)
+    m2.force_hysteresis = (("pressure", 6.0e3, 4.2),)
+    m2.save(tmp_path / "hy.toml")
+    r = ActuatorModel.load(tmp_path / "hy.toml")
+    (inp, w, a), = r.force_hysteresis
+    assert inp == "pressure" and w == pytest.approx(6.0e3, rel=1e-12) and a == pytest.approx(4.2, rel=1e-12)
+    np.testing.assert_allclose(pack([r]).hy[0], [6.0e3, 4.2], rtol=1e-12)
+    bad = tmp_path / "bad.toml"
+    bad.write_text((tmp_path / "hy.toml").read_text().replace('"pressure_width [bar]" = 0.06', '"pressure_width [bar]" = -0.06'))
+    with pytest.raises(Exception, match="pressure_width"):
+        ActuatorModel.load(bad)
+
+
+def test_bad_hysteresis_records_are_named(ideal):
+    force = ideal[0].model.force
+    psf = ideal[2]
+    flat = {k: v.copy() for k, v in psf.items()}
+    flat["p1"] = np.full(len(flat["p1"]), 2e5)
+    with pytest.raises(InputError, match="pressure spans 0.00 bar"):
+        idn.analyse_hysteresis(flat, force, 1)
+    with pytest.raises(InputError, match="widths must be positive"):
+        idn.analyse_hysteresis(psf, force, 1, widths_Pa=[-1.0])
+    with pytest.raises(InputError, match="p_low < p_high"):
+        idn.hysteresis_experiment(lambda: TestBed(1), p_low=3e5, p_high=2e5)
+    with pytest.raises(InputError, match="ramp_s"):
+        idn.hysteresis_experiment(lambda: TestBed(1), ramp_s=0.0)
+
+
 # ------------------------------------------------------------------ bad input
 
 def test_bad_records_are_named(tmp_path, ideal):
@@ -217,10 +289,11 @@ def test_bad_records_are_named(tmp_path, ideal):
 @pytest.mark.slow          # 3 strokes and shorter holds in the default suite: tests/test_short_runs.py
 def test_cli_identify_quick_writes_a_model_and_refits_its_records(tmp_path, capsys):
     out = tmp_path / "id"
-    assert main(["identify", "--quick", "--actuator", "1", "--out", str(out), "--save-data"]) == 0
+    assert main(["identify", "--quick", "--actuator", "1", "--out", str(out), "--save-data", "--hysteresis"]) == 0
     text = capsys.readouterr().out
-    assert "Against the truth plant" in text and "actuator_1.toml" in text
+    assert "Against the truth plant" in text and "actuator_1.toml" in text and "Pressure hysteresis" in text
     model = ActuatorModel.load(out / "actuator_1.toml")
+    assert [t[0] for t in model.force_hysteresis] == ["pressure"]
     report = json.loads((out / "identification.json").read_text())
     fits = report["actuators"]["1"]["fits"]["force_polynomial"]
     assert fits["max_error_N"] == pytest.approx(model.force.max_error_N)
@@ -228,8 +301,11 @@ def test_cli_identify_quick_writes_a_model_and_refits_its_records(tmp_path, caps
     # the written records fit again from the files, to the same model
     out2 = tmp_path / "files"
     assert main(["identify", "--data", str(out / "psf.csv"), "--steps-data", str(out / "steps.csv"),
-                 "--out", str(out2)]) == 0
+                 "--hysteresis-data", str(out / "hysteresis.csv"), "--out", str(out2)]) == 0
     again = ActuatorModel.load(out2 / "actuator_1.toml")
+    (_, w1, a1), = model.force_hysteresis
+    (_, w2, a2), = again.force_hysteresis
+    assert a2 == pytest.approx(a1, abs=0.1) and w2 == pytest.approx(w1, rel=0.2)   # CSV rounding: a grid step at most
     s, p = np.meshgrid(np.linspace(-0.02, 0.02, 5), np.linspace(2e5, 4.5e5, 5))
     assert np.abs(again.force(s, p) - model.force(s, p)).max() < 0.1     # CSV rounding only
     np.testing.assert_allclose(again.k, model.k, rtol=1e-3, atol=10.0)
@@ -239,6 +315,8 @@ def test_cli_identify_quick_writes_a_model_and_refits_its_records(tmp_path, caps
     (["--actuator", "7"], "actuators 1..6"),
     (["--data", "/nonexistent/psf.csv"], "cannot read"),
     (["--steps-data", "x.csv"], "needs the p,s,F record"),
+    (["--hysteresis-data", "x.csv"], "--hysteresis-data needs the p,s,F and voltage-step records"),
+    (["--hysteresis", "--data", "x.csv"], "with measured records give --hysteresis-data"),
     (["--strokes", "0"], "--strokes"),
     (["--hold-s", "-1"], "--hold-s"),
     (["--effects", "none,+wobble"], "unknown item '+wobble'"),
