@@ -56,7 +56,7 @@ VOLTAGE_STEPS_V = np.round(3.4 + 0.2 * np.arange(16), 9)             # 3.4 .. 6.
 U_REF_RISE_V = 2.0                         # reference before a pressure increase (Fig. 4.14)
 U_REF_FALL_V = 8.0                         # reference before a pressure decrease (Fig. 4.15)
 HYSTERESIS_STROKES_M = (-12e-3, -4e-3, 4e-3, 12e-3)   # the pressure-hysteresis experiment's strokes
-HYSTERESIS_P_PA = (1.2e5, 4.2e5)           # its ramps' ends: above the fold at these strokes
+HYSTERESIS_P_PA = (1.5e5, 4.2e5)           # its ramps' ends: above the fold at these strokes (<= 1.4 bar)
 
 # ------------------------------------------------------------------ assumptions of the fits
 # Thesis 3.6: the coil spring, c = 7 N/mm, pre-stressed to 251 N at s = 0
@@ -237,8 +237,8 @@ def hysteresis_experiment(make_bed: Callable, strokes_m=HYSTERESIS_STROKES_M, p_
 
     At every stroke [m] the PI (:class:`PressurePI`) holds ``p_low`` [Pa] for ``settle_s`` [s],
     then its target ramps to ``p_high`` and back, ``cycles`` times, each ramp ``ramp_s`` [s]
-    (default 3 bar in 6 s: slow enough that the PI follows within a few mbar, the valve and
-    hose lags being ~10 ms). The force then runs up one branch and down the other of its
+    (default 3 bar in 6 s: the PI lags ~2 mbar, docs/actuator_notes.md). The force then runs
+    up one branch and down the other of its
     hysteresis loop (:func:`analyse_hysteresis`). Not in the thesis, whose p,s,F steps only
     rise. Channels as :func:`psf_experiment`.
     """

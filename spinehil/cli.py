@@ -1073,7 +1073,7 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--data", help="fit a measured p,s,F record (channel CSV) instead of simulating")
     idf.add_argument("--steps-data", help="with --data: the voltage-step record; writes the parameter file")
     idf.add_argument("--hysteresis", action="store_true",
-                     help="also the force's pressure hysteresis: pressure ramps at 4 strokes (96 s simulated), "
+                     help="also the force's pressure hysteresis: pressure ramps at 4 strokes (100 s simulated), "
                           "the fit into each model file's [force_hysteresis] (the improved controller compensates it)")
     idf.add_argument("--hysteresis-data", help="with --data and --steps-data: a record of pressure ramps at fixed "
                                                "strokes, fitted as --hysteresis does")
