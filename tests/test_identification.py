@@ -11,7 +11,7 @@ from platform_ctrl import muscle as mu
 from platform_ctrl.actuator_model import ActuatorModel
 from platform_ctrl.plant import Effects, TestBed
 from spinehil.cli import main
-from spinehil.core.errors import InputError
+from spinehil.core.errors import InputError, ParameterError
 
 STROKES = idn.stroke_grid(5)          # +20, +10, 0, -10, -20 mm
 STEP_STROKES = idn.stroke_grid(3)
@@ -235,7 +235,7 @@ def test_the_identified_hysteresis_goes_through_the_model_file_to_the_controller
     np.testing.assert_allclose(pack([r]).hy[0], [6.0e3, 4.2], rtol=1e-12)
     bad = tmp_path / "bad.toml"
     bad.write_text((tmp_path / "hy.toml").read_text().replace('"pressure_width [bar]" = 0.06', '"pressure_width [bar]" = -0.06'))
-    with pytest.raises(Exception, match="pressure_width"):
+    with pytest.raises(ParameterError, match="pressure_width.*must be > 0"):
         ActuatorModel.load(bad)
 
 
