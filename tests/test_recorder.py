@@ -130,6 +130,25 @@ def test_bad_messages_are_recorded_and_skipped_on_read(tmp_path):
         read_recording(path, b"wrong key")
 
 
+def test_a_keyed_message_on_another_streams_key_is_recorded_and_skipped_on_read(tmp_path):
+    """A process of the run (the key) that publishes a heartbeat on the supervisor's state key:
+    the recording keeps its bytes, the reader skips it with the reason, so what reads the
+    state topic sees state messages only (spinehil bench faults once stopped on one)."""
+    c = Codec(KEY)
+    sup = c.for_source("supervisor")
+    path = tmp_path / "run.mcap"
+    with Recorder(path, {"rig": "sim"}, key=KEY) as rec:
+        rec.write(K["state"], sup.encode("state", 0, 0.0, {"state": [2.0], "mode": [0.0], "t_protocol": [0.0],
+                                                           "load": np.zeros(6)}))
+        rec.write(K["state"], sup.encode("heartbeat", 0, 0.0, {"period": [0.02]}))
+        rec.write(K["heartbeat"] + "/supervisor", sup.encode("heartbeat", 1, 0.0, {"period": [0.02]}))
+        assert rec.count == 3
+    r = read_recording(path, KEY)
+    assert [m.kind for m in r.messages[K["state"]]] == ["state"]
+    assert [m.kind for m in r.messages[K["heartbeat"] + "/supervisor"]] == ["heartbeat"]
+    assert r.skipped == {K["state"]: 1} and r.reasons == {"a heartbeat message on the state key": 1}
+
+
 def test_recorder_refuses_overwrite_and_bad_interval(tmp_path):
     path = tmp_path / "run.mcap"
     Recorder(path, {}).close()

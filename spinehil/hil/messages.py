@@ -344,6 +344,18 @@ def keys(rig: str = "sim") -> dict[str, str]:
             "heartbeat": f"{base}/heartbeat", "alive": f"{base}/alive"}
 
 
+def stream_of_key(key: str) -> str | None:
+    """The stream a key expression of :func:`keys` carries (``spinehil/<rig>/supervisor/state``
+    -> ``state``, ``spinehil/<rig>/heartbeat/<process>`` -> ``heartbeat``); None for another key."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != "spinehil":
+        return None
+    rest = "/".join(parts[2:])
+    if parts[2] == "heartbeat" and len(parts) == 4:
+        return "heartbeat"
+    return next((s for s, k in keys("_").items() if k == f"spinehil/_/{rest}" and s in PUBLISHERS), None)
+
+
 _HEADER_FIELDS = [
     ("magic", "char[2]", 0, None, "b\"SH\""),
     ("version", "u8", 2, None, f"{VERSION}"),

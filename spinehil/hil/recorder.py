@@ -67,7 +67,7 @@ from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_text
 from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
-                                   PUBLISHERS, Codec, Message, body_size, keys, layout, parse_run_id, schema,
+                                   PUBLISHERS, Codec, Message, body_size, keys, layout, parse_run_id, schema, stream_of_key,
                                    supervisor_watch_s)
 from spinehil.hil.transport import DEFAULT_PORT, read_key, session, token_session, wait_for_links
 
@@ -820,6 +820,11 @@ def read_recording(path: str | Path, key: bytes = b"", run_id: bytes | None = No
             except InputError as exc:
                 skipped[topic] += 1
                 reasons[_reason(exc)] += 1
+                continue
+            want = stream_of_key(topic)
+            if want is not None and msg.kind != want:      # a keyed process's message on another key
+                skipped[topic] += 1
+                reasons[f"a {msg.kind} message on the {want} key"] += 1
                 continue
             run_ids[msg.run_id] += 1
             rec.messages[topic].append(msg)
