@@ -350,10 +350,13 @@ def stream_of_key(key: str) -> str | None:
     parts = key.split("/")
     if len(parts) < 3 or parts[0] != "spinehil":
         return None
-    rest = "/".join(parts[2:])
     if parts[2] == "heartbeat" and len(parts) == 4:
         return "heartbeat"
-    return next((s for s, k in keys("_").items() if k == f"spinehil/_/{rest}" and s in PUBLISHERS), None)
+    return _STREAM_OF_KEY_TAIL.get("/".join(parts[2:]))
+
+
+# the key's tail after spinehil/<rig>/ -> the stream it carries (keys())
+_STREAM_OF_KEY_TAIL = {k.split("/", 2)[2]: st for st, k in keys("_").items() if st in PUBLISHERS}
 
 
 _HEADER_FIELDS = [

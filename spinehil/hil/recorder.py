@@ -765,6 +765,7 @@ def read_recording(path: str | Path, key: bytes = b"", run_id: bytes | None = No
     rec = Recording(str(path), authenticated=bool(key))
     schemas: dict[int, str] = {}
     channels: dict[int, str] = {}
+    streams: dict[str, str | None] = {}       # topic -> the stream its key carries (stream_of_key)
     skipped: collections.Counter = collections.Counter()
     reasons: collections.Counter = collections.Counter()
     run_ids: collections.Counter = collections.Counter()
@@ -777,6 +778,7 @@ def read_recording(path: str | Path, key: bytes = b"", run_id: bytes | None = No
             schemas[r.id] = r.name
         elif kind == "channel":
             channels[r.id] = r.topic
+            streams[r.topic] = stream_of_key(r.topic)
             rec.topics[r.topic] = {"encoding": r.message_encoding, "schema": schemas.get(r.schema_id, ""),
                                    "metadata": dict(r.metadata)}
             rec.messages.setdefault(r.topic, [])
@@ -821,7 +823,7 @@ def read_recording(path: str | Path, key: bytes = b"", run_id: bytes | None = No
                 skipped[topic] += 1
                 reasons[_reason(exc)] += 1
                 continue
-            want = stream_of_key(topic)
+            want = streams[topic]
             if want is not None and msg.kind != want:      # a keyed process's message on another key
                 skipped[topic] += 1
                 reasons[f"a {msg.kind} message on the {want} key"] += 1
