@@ -223,7 +223,7 @@ class ExtremeTap:
         reference) and the intact segment's, at the same load; ``params``: the vertebra
         parameter set (name, path or SegmentParams; default the shipped one)."""
         from spinehil.hil.specimens import implant_of
-        from vertebra_model.implants import implanted_equilibrium, intact_equilibrium
+        from vertebra_model.implants import implanted_equilibrium, intact_equilibrium, sliding_stiffness
         from vertebra_model.model import Segment
         from vertebra_model.parameters import resolve_params
         sp = resolve_params(params)
@@ -251,11 +251,14 @@ class ExtremeTap:
                         "compression_share": float(w[2]) / comp if comp > 0 else None,
                         "moment_Nm": float(-w[j]),
                         "moment_share": float(-w[j]) / applied_M if abs(applied_M) > 1e-9 else None}
+            lam, modes = sliding_stiffness(tissues, pred_implant, e_i)
             rows.append({
                 "t_s": t, "phase": phase, "axis": AXES[j], "moment_Nm": applied_M, "compression_N": comp,
                 "rotation_deg": {"hil": float(s["motion"][j]), "implanted_model": float(m_i[j]),
                                  "intact_model": float(m_s[j])},
                 "error_deg": abs(float(s["motion"][j]) - float(m_i[j])),
+                "off_axis_error_deg": max(abs(float(s["motion"][a]) - float(m_i[a])) for a in (3, 4, 5) if a != j),
+                "sliding_stiffness_Nm_per_rad": float(lam[0]), "sliding_soft_mode": modes[:, 0].tolist(),
                 "motion_hil": s["motion"].tolist(), "motion_implanted_model": m_i.tolist(),
                 "motion_intact_model": m_s.tolist(),
                 "implant_hil": share(w_hil), "implant_model": share(w_imp), "intact_disc": share(w_disc),
@@ -359,6 +362,7 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
     key = frequency_key(proto, freq_hz)
     return {"protocol": proto.name, "implant": name, "effects": effects, "frequency": key, "instants": rows,
             "rotation_error_deg_max": float(max(r["error_deg"] for r in rows)),
+            "off_axis_error_deg_max": float(max(r["off_axis_error_deg"] for r in rows)),
             "max_error_deg": max_errors(rows, key),
             "notes": "motion: C5 on C6 from the intact unloaded pose, K6 axes (mm, deg); implant load "
                      "from the load cells (legs' TCP wrench minus weight, averaged over the "
@@ -366,7 +370,11 @@ def implant_test(protocol_name: str = "implant_siskey", implant: str | None = No
                      "the carrier's compression / applied compression and its moment about K5 on "
                      "the principal axis / applied moment; models: static equilibria at the same load; "
                      "max_error_deg: the largest |HIL - implanted model| rotation per motion and "
-                     "frequency [Hz] of the load cycles"}
+                     "frequency [Hz] of the load cycles; off_axis_error_deg: the same about the two other "
+                     "axes (the coupled motions); sliding_stiffness_Nm_per_rad: the implanted statics' "
+                     "softest rotational stiffness with the articulation sliding, negative where that "
+                     "equilibrium is a saddle (vertebra_model.implants.sliding_stiffness), "
+                     "sliding_soft_mode its direction (rotation about K6 x, y, z)"}
 
 
 def implant_tests(protocol_name: str = "implant_siskey", implant: str | None = None, effects: str = "all",
@@ -386,7 +394,7 @@ def format_implant_test(res: dict) -> str:
              "rotation of C5 on C6 [deg] at each extreme: HIL (measured) | implanted model | intact model;"
              " load carried by the implant (HIL, implanted model) and by the intact disc:",
              f"{'t [s]':>6} {'phase':18} {'load':>12} {'HIL':>7} {'impl.':>7} {'intact':>7}   "
-             f"{'Fz share HIL/impl./disc':>24}   {'M share HIL/impl./disc':>23}"]
+             f"{'Fz share HIL/impl./disc':>24}   {'M share HIL/impl./disc':>23}   {'off-axis':>8} {'K_slide':>8}"]
     for r in res["instants"]:
         def pc(x):
             return "   -" if x is None else f"{100 * x:4.0f}"
@@ -397,8 +405,13 @@ def format_implant_test(res: dict) -> str:
             f"{pc(r['implant_hil']['compression_share'])} {pc(r['implant_model']['compression_share'])} "
             f"{pc(r['intact_disc']['compression_share'])} %          "
             f"{pc(r['implant_hil']['moment_share'])} {pc(r['implant_model']['moment_share'])} "
-            f"{pc(r['intact_disc']['moment_share'])} %")
+            f"{pc(r['intact_disc']['moment_share'])} %   {r['off_axis_error_deg']:8.2f} "
+            f"{r['sliding_stiffness_Nm_per_rad']:+8.2f}")
     lines.append(f"largest |HIL - implanted model| rotation: {res['rotation_error_deg_max']:.3f} deg; per motion "
                  f"at {res['frequency']} Hz: " + ", ".join(f"{a} {v[res['frequency']]:.3f}"
                                                           for a, v in res["max_error_deg"].items()))
+    lines.append(f"largest |HIL - implanted model| about the other two axes (coupled motion): "
+                 f"{res['off_axis_error_deg_max']:.3f} deg. K_slide [Nm/rad]: the implanted statics' softest "
+                 "rotational stiffness while the articulation slides; below 0 that equilibrium is a saddle, "
+                 "and a rig (or a specimen) leaves it along its mode")
     return "\n".join(lines)

@@ -10,7 +10,8 @@ from spinehil.core.spatial import so3_exp, transport
 from tests.conftest import fd_stiffness
 from vertebra_model.implants import (BALL_FRICTION_COEFFICIENT, BallSocketImplant, ElastomericDisc,
                                      _kinematics, cup_contact_tensor, implanted_equilibrium,
-                                     intact_equilibrium, intact_reference_pose, load_sharing_report)
+                                     intact_equilibrium, intact_reference_pose, load_sharing_report,
+                                     sliding_stiffness)
 from vertebra_model.model import Segment
 
 RNG = np.random.default_rng(7)
@@ -252,6 +253,58 @@ def test_implanted_equilibrium_balances(no_disc, make):
     assert eq.load.moment[1] == 1.8 and eq.carrier == "implant"
 
 
+def _implanted(name, F, M):
+    """The thesis set's tissues without disc, the rig's implant ``name`` implanted at their
+    unloaded pose (as the implant test has them), and their statics under (F [N], M [Nm])."""
+    from spinehil.hil.specimens import implant_of
+    from vertebra_model.parameters import resolve_params
+    sp = resolve_params("de_jager_1996")
+    tissues, imp = Segment(sp, disc=False), implant_of(name=name, params=sp)
+    eq = implanted_equilibrium(tissues, imp, (np.asarray(F, float), np.asarray(M, float)),
+                               state=getattr(imp, "initial_state", None))
+    return tissues, imp, eq
+
+
+@pytest.mark.parametrize("name", ["elastomeric", "ball_socket"])
+def test_sliding_stiffness_is_the_condensed_tangent_without_friction(name):
+    """The oracle: central differences of the generalized forces (tissues + load + the implant
+    with its friction off), the translations condensed by hand."""
+    import dataclasses
+    tissues, imp, eq = _implanted(name, [0.0, 0.0, -150.0], [0.0, -1.5, 0.0])
+    free = dataclasses.replace(imp, friction_coefficient=0.0) if name == "ball_socket" else imp
+    load = tissues.load(eq.load.force, eq.load.moment)
+
+    def tau(q):
+        R, p, J_K5 = _kinematics(tissues, q)
+        return tissues.evaluate(q, load=load).tau + J_K5.T @ free.static_wrench(R, p, eq.implant_state)[0]
+    K = np.zeros((6, 6))
+    for j in range(6):
+        dq = np.zeros(6)
+        dq[j] = 1e-7
+        K[:, j] = -(tau(eq.q + dq) - tau(eq.q - dq)) / 2e-7
+    K_rr = K[3:, 3:] - K[3:, :3] @ np.linalg.solve(K[:3, :3], K[:3, 3:])
+    lam, modes = sliding_stiffness(tissues, imp, eq)
+    assert np.allclose(lam, np.sort(np.linalg.eigvals(K_rr).real), rtol=0.02, atol=0.05)
+    assert np.allclose(K_rr @ modes[:, 0], lam[0] * modes[:, 0], atol=0.05)
+    assert np.allclose(np.linalg.norm(modes, axis=0), 1.0)
+
+
+def test_the_ball_and_socket_statics_is_a_saddle_while_it_slides_in_extension():
+    """Under the ball-and-socket protocol's extension extreme (150 N, -1.5 Nm) the implanted
+    statics holds against a sideways turn only while the articulation sticks: sliding, its
+    softest mode (lateral bending coupled to axial rotation) has negative stiffness, so a rig
+    leaves that equilibrium along it (docs/implants.md, "Stability while sliding"). The
+    elastomeric disc, at the same load, holds in every direction."""
+    tissues, imp, eq = _implanted("ball_socket", [0.0, 0.0, -150.0], [0.0, -1.5, 0.0])
+    lam, modes = sliding_stiffness(tissues, imp, eq)
+    assert lam[0] < 0.0 < lam[1]
+    assert abs(modes[1, 0]) < 0.1 and abs(modes[0, 0]) > 0.3 and abs(modes[2, 0]) > 0.3
+    tissues, imp, eq = _implanted("elastomeric", [0.0, 0.0, -150.0], [0.0, -1.5, 0.0])
+    assert sliding_stiffness(tissues, imp, eq)[0][0] > 0.0
+    with pytest.raises(InputError, match="disc=False"):
+        sliding_stiffness(Segment(), imp, eq)
+
+
 def test_intact_equilibrium_matches_statics(segment):
     eq = intact_equilibrium(segment, (PRELOAD, np.zeros(3)))
     assert np.abs(eq.balance).max() < 1e-6
@@ -463,3 +516,22 @@ def test_rendering_within_target(protocol, freq, cycles):
     assert res["max_error_deg"]
     worst = {m: by_f[key] for m, by_f in res["max_error_deg"].items()}
     assert max(worst.values()) < RENDER_TARGET_DEG[key], worst
+
+
+@pytest.mark.slow
+def test_the_ball_and_socket_rig_leaves_the_saddle_along_its_soft_mode():
+    """No plant effect at all, so nothing but the loop's own small errors disturbs the rig: at
+    the ball and socket's extension extreme (0.5 Hz, the file's three cycles) C5 has turned
+    sideways, off the implanted statics by more than the rendering target, along the statics'
+    soft mode while sliding, which is negative there. The coupled-motion error the implant test
+    reports at that extreme is the implanted segment's instability (a specimen on any rig would
+    leave it), not the rig's rendering (docs/implants.md, "Stability while sliding")."""
+    from spinehil.implant_run import implant_test
+    res = implant_test("implant_ball_socket", effects="none", hil_options={"params": "de_jager_1996"})
+    row = [r for r in res["instants"] if r["axis"] == "My" and r["moment_Nm"] < 0][-1]
+    off = np.array(row["motion_hil"][3:]) - np.array(row["motion_implanted_model"][3:])
+    mode = np.array(row["sliding_soft_mode"])
+    off[1] = mode[1] = 0.0                       # about x and z: the principal axis is y
+    assert row["sliding_stiffness_Nm_per_rad"] < 0.0
+    assert row["off_axis_error_deg"] > RENDER_TARGET_DEG["0.5"]
+    assert abs(off @ mode) / (np.linalg.norm(off) * np.linalg.norm(mode)) > 0.9, (off, mode)

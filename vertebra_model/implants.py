@@ -29,7 +29,7 @@ come from are in docs/implants.md (with the reasons for those no source gave).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any, Sequence
 
@@ -739,6 +739,34 @@ def intact_equilibrium(segment: Segment, load, q0: np.ndarray | None = None) -> 
     D = segment.data.oMi[segment.jid].translation.copy()     # joint frame origin = disc centre D
     return _result(segment, eq.q, load, "disc", w_disc, D, None, eq.iterations, eq.load_steps,
                    eq.residual, eq.residual_abs)
+
+
+def sliding_stiffness(tissues: Segment, implant, eq: ImplantedEquilibrium) -> tuple[np.ndarray, np.ndarray]:
+    """How stable an implanted equilibrium ``eq`` is once the articulation slides.
+
+    While a ball and socket slides, its Coulomb moment follows the slip direction and
+    resists no sideways rotation, so what holds C5 against a small rotation is the tangent
+    of the residual of :func:`implanted_equilibrium` (tissues, implant, the load held
+    fixed) with the implant's friction set to zero. The translations are condensed
+    (they re-balance at once against the stiff contact):
+    K = K_rr - K_rt K_tt^-1 K_tr [Nm/rad], in the rotation coordinates of q.
+
+    Returns (the real parts of K's eigenvalues, ascending [Nm/rad]; the matching
+    eigenvectors as columns, unit length). A negative value: the equilibrium is a saddle
+    while the articulation slides, and any disturbance that turns C5 along that mode
+    grows until the tissues or the friction's sticking stop it. An implant without
+    friction (the elastomeric disc) is taken as it is.
+    """
+    if "disc" in tissues.elements:
+        raise InputError("sliding_stiffness: the tissues include the disc; use Segment(disc=False)")
+    free = (replace(implant, friction_coefficient=0.0)
+            if getattr(implant, "friction_coefficient", 0.0) else implant)
+    _, K, _, _ = _residual(tissues, free, eq.q, eq.load.row, eq.implant_state, True)
+    K_rr = K[3:, 3:] - K[3:, :3] @ np.linalg.solve(K[:3, :3], K[:3, 3:])
+    lam, V = np.linalg.eig(K_rr)
+    order = np.argsort(lam.real)
+    V = np.real(V[:, order])
+    return lam.real[order], V / np.linalg.norm(V, axis=0)
 
 
 def _result(seg: Segment, q, load: ExternalLoad, carrier: str, w_carrier, centre, state,
