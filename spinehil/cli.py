@@ -566,6 +566,9 @@ def format_run(res: dict) -> str:
                      f"latency p50 {res['latency_us_p50']:.0f} us, p99 {res['latency_us_p99']:.0f} us")
     if res["outcome"] != "done":
         lines.append("the run ended in the SAFE STATE: " + "; ".join(res["reasons"]))
+        hint = starved_hint(res)
+        if hint:
+            lines.append(hint)
     else:
         lines.append("the protocol ran to its end without a safe state")
     for n, r in res.get("processes", {}).items():
@@ -574,6 +577,27 @@ def format_run(res: dict) -> str:
         if k in res:
             lines.append(f"{k}: {res[k]}")
     return "\n".join(lines)
+
+
+# What the safe reasons of a stream that came too late say (spinehil.hil.nodes): a deadline
+# missed, a target answering an old pose, a process's heartbeat stalled, the valve commands gone
+TIMING_REASONS = ("deadline", "answers a pose", "stalled (no heartbeat", "no valve command")
+
+
+def starved_hint(res: dict) -> str | None:
+    """A line for a run that ended safe on timing (:data:`TIMING_REASONS` in its reasons or
+    a process's safe reason): the machine's load, and what that means; None otherwise."""
+    import os
+    said = list(res.get("reasons", [])) + [str(r.get("safe_reason")) for r in res.get("processes", {}).values()
+                                           if isinstance(r, dict) and r.get("safe_reason")]
+    if not any(k in r for r in said for k in TIMING_REASONS):
+        return None
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"a stream came too late: the processes did not get the CPU their 1 kHz loops need (load "
+            f"average {load:.1f} on {os.cpu_count()} cores). That is the rig's safety working, not a "
+            "fault of the model; on a quiet machine the same run goes whole more often (docs/hil.md, "
+            "\"The demo\"). On the simulated rig a longer deadline (--deadline-ms 100) tolerates longer "
+            "stalls; a real rig keeps the lab's")
 
 
 def cmd_platform(args) -> int:

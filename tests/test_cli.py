@@ -72,3 +72,19 @@ def test_a_csv_that_is_not_utf8_is_a_clear_error(tmp_path, capsys):
     assert cli.main(["identify", "--data", str(f), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "line 3: not UTF-8" in err and "Traceback" not in err
+
+
+def test_a_run_ended_safe_on_timing_says_the_machine_was_busy():
+    """The summary of a run that a late stream ended names the machine's load; a safe state for
+    any other reason (a limit), or a run done, gets no such line."""
+    from spinehil.cli import format_run, starved_hint
+    late = {"wall_s": 1.0, "outcome": "safe", "reasons": ["supervisor ended safe: the controller reports its safe state"],
+            "processes": {"controller": {"safe_reason": "target wrench answers a pose 15.2 ms old"}}}
+    assert "load average" in starved_hint(late) and "cores" in format_run(late)
+    stalled = dict(late, reasons=["supervisor ended safe: process model stalled (no heartbeat for 160 ms)"],
+                   processes={})
+    assert starved_hint(stalled) is not None
+    limit = dict(late, processes={"controller": {"safe_reason": "target Fy = 31.50 beyond the protocol's specimen "
+                                                                 "limit 30"}})
+    assert starved_hint(limit) is None and "load average" not in format_run(limit)
+    assert starved_hint({"outcome": "done", "reasons": [], "processes": {}}) is None
