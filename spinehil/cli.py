@@ -586,11 +586,15 @@ TIMING_REASONS = ("deadline", "answers a pose", "stalled (no heartbeat", "no val
 
 def starved_hint(res: dict) -> str | None:
     """A line for a run that ended safe on timing (:data:`TIMING_REASONS` in its reasons or
-    a process's safe reason): the machine's load, and what that means; None otherwise."""
+    a process's safe reason, or a process's liveliness lost while the process ran on): the
+    machine's load, and what that means; None otherwise."""
     import os
     said = list(res.get("reasons", [])) + [str(r.get("safe_reason")) for r in res.get("processes", {}).values()
                                            if isinstance(r, dict) and r.get("safe_reason")]
-    if not any(k in r for r in said for k in TIMING_REASONS):
+    import re
+    # a token lost while its process ran on (the launcher saw no exit): its lease ran out unheard
+    lost = [m.group(1) for r in said for m in [re.search(r"process (\S+) is dead \(liveliness lost\)", r)] if m]
+    if not any(k in r for r in said for k in TIMING_REASONS) and not any(n not in res.get("died", {}) for n in lost):
         return None
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return (f"a stream came too late: the processes did not get the CPU their 1 kHz loops need (load "

@@ -88,3 +88,6 @@ def test_a_run_ended_safe_on_timing_says_the_machine_was_busy():
                                                                  "limit 30"}})
     assert starved_hint(limit) is None and "load average" not in format_run(limit)
     assert starved_hint({"outcome": "done", "reasons": [], "processes": {}}) is None
+    lease = dict(late, reasons=["supervisor ended safe: process recorder is dead (liveliness lost)"], processes={})
+    assert starved_hint(lease) is not None                       # the recorder ran on: its lease ran out
+    assert starved_hint(dict(lease, died={"recorder": -9})) is None   # it did die
