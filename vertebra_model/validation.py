@@ -236,7 +236,7 @@ def format_table(result: dict[str, Any]) -> str:
     """The validation table: main and coupled motions, reference, z, element loads."""
     lines = [f"Moroney validation, facets = {result['facets']}, parameters = {result['parameters']}, "
              f"preload Fz = {result['preload']['Fz_N']:.0f} N",
-             f"{'case':5s} {'load':>14s} {'model':>8s} {'ref mean':>9s} {'ref SD':>7s} {'z':>6s}  "
+             f"{'case':5s} {'load':>14s} {'model':>11s} {'ref mean':>9s} {'ref SD':>7s} {'z':>6s}  "
              f"{'coupled motions (mm, deg)':48s}"]
     for c in result["cases"]:
         load = next(f"{k.split('_')[0]}={v:+.1f}{k.split('_')[1]}" for k, v in c["load"].items() if v)
@@ -244,7 +244,7 @@ def format_table(result: dict[str, Any]) -> str:
         sd = f"{c['ref_sd']:7.2f}" if c["ref_sd"] is not None else f"{'-':>7s}"
         z = f"{c['z']:+6.2f}" if c["z"] is not None else (f"x{c['ratio']:5.2f}" if "ratio" in c else f"{'-':>6s}")
         coupled = " ".join(f"{k.rsplit('_', 1)[0]}={v:+.2f}" for k, v in c["coupled"].items())
-        lines.append(f"{c['name']:5s} {load:>14s} {c['model']:7.3f}{c['unit'][:2]:2s}{ref} {sd} {z}  {coupled}")
+        lines.append(f"{c['name']:5s} {load:>14s} {c['model']:7.3f} {c['unit']:3s}{ref} {sd} {z}  {coupled}")
     lines.append("")
     names = list(LIGAMENT_NAMES)
     lines.append(f"{'case':5s} " + " ".join(f"{n:>8s}" for n in names)
@@ -472,14 +472,16 @@ def format_curves(curves: dict[str, dict[str, Any]]) -> str:
     c0 = next(iter(curves.values()))
     lines = [f"moment-rotation curves, 0 to +-{c0['peak_Nm']:.1f} Nm at {c0['rate_Nm_s']} Nm/s, "
              f"{c0['cycles']} cycles, figures of the last (quasi-static with the model's dampers):",
-             f"{'direction':22s} {'ROM [deg]':>10s} {'EZ [deg]':>9s} {'NZ [deg]':>9s} "
+             "(ROM and EZ per side; NZ, the stiffnesses and the hysteresis are the whole loop's)",
+             f"{'direction':30s} {'ROM [deg]':>10s} {'EZ [deg]':>9s} {'NZ [deg]':>9s} "
              f"{'k_NZ [Nm/deg]':>14s} {'k_EZ end':>9s} {'hysteresis [Nm deg]':>20s}"]
     for c in curves.values():
         for side in (c["positive"], c["negative"]):
-            lines.append(f"{c['axis'] + ' ' + side:22s} {c['rom_deg'][side]:10.3f} "
-                         f"{c['elastic_zone_deg'][side]:9.3f} {c['neutral_zone_deg']:9.4f} "
-                         f"{c['stiffness_Nm_per_deg']['neutral_zone']:14.3f} "
-                         f"{c['stiffness_Nm_per_deg']['elastic_zone_end']:9.3f} {c['hysteresis_Nm_deg']:20.4f}")
+            loop = (f" {c['neutral_zone_deg']:9.4f} {c['stiffness_Nm_per_deg']['neutral_zone']:14.3f} "
+                    f"{c['stiffness_Nm_per_deg']['elastic_zone_end']:9.3f} {c['hysteresis_Nm_deg']:20.4f}"
+                    if side == c["positive"] else "")
+            lines.append(f"{c['axis'] + ', ' + side:30s} {c['rom_deg'][side]:10.3f} "
+                         f"{c['elastic_zone_deg'][side]:9.3f}{loop}")
     return "\n".join(lines)
 
 
