@@ -118,6 +118,52 @@ def test_losing_the_controller_leaves_the_rig_holding_the_specimen_wrench(mode, 
     assert ls.sup.state == "safe"                  # the rig's event and the missing status tell it
 
 
+def test_between_a_stale_command_and_its_deadline_the_rig_coasts_on_its_hold():
+    """The controller's last command (8 V, a fast fill) and then nothing, within the 15 ms deadline:
+    once that command is stale (2.5 ms) the rig applies its hold's law about the pressures it
+    learnt (leak balance, learnt offset, 2 V/bar), not the stale 8 V that would fill on at full
+    rate; it does not latch, and the next command is applied again."""
+    from types import SimpleNamespace
+    from spinehil.hil.nodes import HOLD_FRESH_S, HOLD_GAIN_V_PER_PA, RigNode
+
+    class Bench:                                   # a rig whose pressures and forces stand still
+        time = 0.0
+
+        def __init__(self):
+            self.applied = []
+
+        def hold_voltages(self):
+            return np.full(6, 5.0)
+
+        def step(self, u):
+            self.applied.append(np.array(u))
+            self.time += 1e-3
+            return SimpleNamespace(Q=np.full(6, 10.0), p=np.full(6, 2.5e5), s=np.zeros(6),
+                                   saturated=np.zeros((6, 3), bool))
+
+    codec = Codec(KEY, new_run_id())
+    ctrl = codec.for_source("controller")
+    node = RigNode(Bench(), codec)
+    bench = node.rig
+    t, seq = 0.0, 0
+    for _ in range(200):                           # commanded at 5.1 V: the learnt offset is 0.1 V
+        node.on_valves(ctrl.encode("valves", seq, t, {"u": np.full(6, 5.1)}), t)
+        node.tick(t)
+        t, seq = t + 1e-3, seq + 1
+    node.on_valves(ctrl.encode("valves", seq, t, {"u": np.full(6, 8.0)}), t)
+    for _ in range(12):
+        node.tick(t)
+        t += 1e-3
+    fresh, stale = bench.applied[-12:-12 + int(HOLD_FRESH_S / 1e-3) + 1], bench.applied[-12 + 3:]
+    assert all(np.allclose(u, 8.0) for u in fresh)
+    coast = 5.0 + node.u_bias + HOLD_GAIN_V_PER_PA * (node.p_ref - 2.5e5)
+    assert all(np.allclose(u, coast) for u in stale) and coast.max() < 5.5    # the 5.1 V it learnt, mostly
+    assert node.hold is None
+    node.on_valves(ctrl.encode("valves", seq + 1, t, {"u": np.full(6, 6.0)}), t)
+    node.tick(t)
+    assert np.allclose(bench.applied[-1], 6.0) and node.hold is None
+
+
 # one seed in the default suite, the others slow (.ci/run runs both)
 SEEDS = [1] + [pytest.param(s, marks=pytest.mark.slow) for s in (2, 3, 4, 5)]
 

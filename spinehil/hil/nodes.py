@@ -156,7 +156,9 @@ class RigNode:
     away), from the means it learnt while commanded (:data:`HOLD_REF_S`, :data:`HOLD_BIAS_S`).
     The hold latches until the run ends: valve commands are ignored, every
     sensor sample carries the safe flag, and one event (rig hold, or e-stop) tells the
-    supervisor. A real rig driver does the same (docs/interfaces.md).
+    supervisor. A real rig driver does the same (docs/interfaces.md). Between a command's
+    staleness (:data:`HOLD_FRESH_S`) and the deadline the rig coasts on the hold's law,
+    unlatched: the next command takes over again.
     """
 
     period = 1e-3
@@ -236,11 +238,18 @@ class RigNode:
         if self.hold is None and (self._estop or self._lost or self.valves.missed(now)):
             out += self._enter_hold(now, "e-stop" if self._estop else self._lost or
                                     f"no valve command for {self.valves.limit * 1e3:.0f} ms")
+        u = self.u
         if self.hold is not None and self.p_hold is not None and self.u_hold is not None:
             if self.hold_force and self.Q_hold is not None:
                 self.p_hold = pressure_following_force(self.p_hold, self.Q_hold, self.Q_last, self.period)
-            self.u = np.clip(self.u_hold + HOLD_GAIN_V_PER_PA * (self.p_hold - self.p_last), 0.0, 10.0)
-        meas = self.rig.step(self.u)
+            self.u = u = np.clip(self.u_hold + HOLD_GAIN_V_PER_PA * (self.p_hold - self.p_last), 0.0, 10.0)
+        elif self.p_ref is not None and self.valves.last is not None and now - self.valves.last > HOLD_FRESH_S:
+            # the command is stale but its deadline not yet out: coast on the hold's law about the
+            # learnt pressures instead of the last command, which drives each pressure on at the
+            # rate it asked for then (docs/hil.md, "The rig's coast"); not a fault, not latched
+            u = np.clip(self._balance() + np.clip(self.u_bias, -HOLD_BIAS_MAX_V, HOLD_BIAS_MAX_V)
+                        + HOLD_GAIN_V_PER_PA * (self.p_ref - self.p_last), 0.0, 10.0)
+        meas = self.rig.step(u)
         self.p_last = np.asarray(meas.p, float).copy()
         self.Q_last = np.asarray(meas.Q, float).copy()
         out.append(("sensors", self.codec.encode("sensors", self.seq, self.rig.time,
