@@ -206,6 +206,11 @@ class RigNode:
     def _balance(self) -> np.ndarray:
         return self.rig.hold_voltages() if hasattr(self.rig, "hold_voltages") else self.u.copy()
 
+    def _held_voltages(self) -> np.ndarray:
+        """The hold's voltages about which its pressure loop acts: the leak balance plus the
+        commands' learnt offset from it (at most HOLD_BIAS_MAX_V)."""
+        return self._balance() + np.clip(self.u_bias, -HOLD_BIAS_MAX_V, HOLD_BIAS_MAX_V)
+
     def _learn(self, now: float) -> None:
         """While the commands come: the means the hold starts from (:data:`HOLD_REF_S`,
         :data:`HOLD_BIAS_S`)."""
@@ -224,7 +229,7 @@ class RigNode:
         learnt = self.p_ref is not None
         self.p_hold = self.p_ref.copy() if learnt else None if self.p_last is None else self.p_last.copy()
         self.Q_hold = self.Q_ref.copy() if learnt else None if self.Q_last is None else self.Q_last.copy()
-        self.u_hold = self._balance() + (np.clip(self.u_bias, -HOLD_BIAS_MAX_V, HOLD_BIAS_MAX_V) if learnt else 0.0)
+        self.u_hold = self._held_voltages() if learnt else self._balance()
         code = 1 if self._estop else 9
         out = self.codec.encode("event", self.event_seq, self.rig.time, {"code": [code], "t_event": [self.rig.time]},
                                 flags=FLAG_SAFE)
@@ -247,8 +252,7 @@ class RigNode:
             # the command is stale but its deadline not yet out: coast on the hold's law about the
             # learnt pressures instead of the last command, which drives each pressure on at the
             # rate it asked for then (docs/hil.md, "The rig's coast"); not a fault, not latched
-            u = np.clip(self._balance() + np.clip(self.u_bias, -HOLD_BIAS_MAX_V, HOLD_BIAS_MAX_V)
-                        + HOLD_GAIN_V_PER_PA * (self.p_ref - self.p_last), 0.0, 10.0)
+            u = np.clip(self._held_voltages() + HOLD_GAIN_V_PER_PA * (self.p_ref - self.p_last), 0.0, 10.0)
         meas = self.rig.step(u)
         self.p_last = np.asarray(meas.p, float).copy()
         self.Q_last = np.asarray(meas.Q, float).copy()
