@@ -412,6 +412,6 @@ def format_implant_test(res: dict) -> str:
                                                           for a, v in res["max_error_deg"].items()))
     lines.append(f"largest |HIL - implanted model| about the other two axes (coupled motion): "
                  f"{res['off_axis_error_deg_max']:.3f} deg. K_slide [Nm/rad]: the implanted statics' softest "
-                 "rotational stiffness while the articulation slides; below 0 that equilibrium is a saddle, "
-                 "and a rig (or a specimen) leaves it along its mode")
+                 "rotational stiffness with the implant's friction off (an articulation sliding); below 0 "
+                 "that equilibrium is a saddle, and a rig (or a specimen) leaves it along its mode")
     return "\n".join(lines)
