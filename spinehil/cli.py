@@ -589,9 +589,9 @@ def starved_hint(res: dict) -> str | None:
     a process's safe reason, or a process's liveliness lost while the process ran on): the
     machine's load, and what that means; None otherwise."""
     import os
+    import re
     said = list(res.get("reasons", [])) + [str(r.get("safe_reason")) for r in res.get("processes", {}).values()
                                            if isinstance(r, dict) and r.get("safe_reason")]
-    import re
     # a token lost while its process ran on (the launcher saw no exit): its lease ran out unheard
     lost = [m.group(1) for r in said for m in [re.search(r"process (\S+) is dead \(liveliness lost\)", r)] if m]
     if not any(k in r for r in said for k in TIMING_REASONS) and not any(n not in res.get("died", {}) for n in lost):
