@@ -211,10 +211,19 @@ class RigNode:
         commands' learnt offset from it (at most HOLD_BIAS_MAX_V)."""
         return self._balance() + np.clip(self.u_bias, -HOLD_BIAS_MAX_V, HOLD_BIAS_MAX_V)
 
+    def _pressure_loop(self, u0: np.ndarray, p_target: np.ndarray) -> np.ndarray:
+        """The hold's law: ``u0`` [V] plus :data:`HOLD_GAIN_V_PER_PA` on the pressure error to
+        ``p_target`` [Pa], within the valves' 0-10 V."""
+        return np.clip(u0 + HOLD_GAIN_V_PER_PA * (p_target - self.p_last), 0.0, 10.0)
+
+    def _fresh(self, now: float) -> bool:
+        """A valve command came no more than :data:`HOLD_FRESH_S` ago."""
+        return self.valves.last is not None and now - self.valves.last <= HOLD_FRESH_S
+
     def _learn(self, now: float) -> None:
         """While the commands come: the means the hold starts from (:data:`HOLD_REF_S`,
         :data:`HOLD_BIAS_S`)."""
-        if self.p_last is None or self.valves.last is None or now - self.valves.last > HOLD_FRESH_S:
+        if self.p_last is None or not self._fresh(now):
             return
         if self.p_ref is None:
             self.Q_ref, self.p_ref, self.u_bias = self.Q_last.copy(), self.p_last.copy(), self.u - self._balance()
@@ -247,12 +256,12 @@ class RigNode:
         if self.hold is not None and self.p_hold is not None and self.u_hold is not None:
             if self.hold_force and self.Q_hold is not None:
                 self.p_hold = pressure_following_force(self.p_hold, self.Q_hold, self.Q_last, self.period)
-            self.u = u = np.clip(self.u_hold + HOLD_GAIN_V_PER_PA * (self.p_hold - self.p_last), 0.0, 10.0)
-        elif self.p_ref is not None and self.valves.last is not None and now - self.valves.last > HOLD_FRESH_S:
+            self.u = u = self._pressure_loop(self.u_hold, self.p_hold)
+        elif self.p_ref is not None and not self._fresh(now):      # p_ref: learnt, so once commanded
             # the command is stale but its deadline not yet out: coast on the hold's law about the
             # learnt pressures instead of the last command, which drives each pressure on at the
             # rate it asked for then (docs/hil.md, "The rig's coast"); not a fault, not latched
-            u = np.clip(self._held_voltages() + HOLD_GAIN_V_PER_PA * (self.p_ref - self.p_last), 0.0, 10.0)
+            u = self._pressure_loop(self._held_voltages(), self.p_ref)
         meas = self.rig.step(u)
         self.p_last = np.asarray(meas.p, float).copy()
         self.Q_last = np.asarray(meas.Q, float).copy()
