@@ -96,3 +96,31 @@ def test_unknown_override():
 def test_override_converts_units():
     p = load_params(overrides={"disc_centre.o_K5_z [m]": -0.007})
     assert p.o_K5[2] == pytest.approx(-0.007)
+
+
+def test_a_wider_facet_gap_takes_its_width_off_the_contact_depth():
+    """with_facet_gap (the residual analysis's facet-gap term): at the extension equilibrium
+    (a rim on a face, eq. 2.4), each facet's force is the contact law's at the depth less the
+    gap (times (1 + cos alpha) / 2, both plates thinner, alpha their angle), for gaps smaller
+    than the depth (once, the depth was cut only where the gap exceeded
+    it, so a 0.1 mm gap left the force unchanged and a 0.2 mm one took it away at once)."""
+    from vertebra_model import kernels
+    from vertebra_model.model import Segment
+    from vertebra_model.parameters import with_facet_gap
+    from vertebra_model.statics import solve_equilibrium
+    P = load_params()
+    seg = Segment(P)
+    R, p = seg.pose_from_q(solve_equilibrium(seg, seg.load([0.0, 0.0, -49.0], [0.0, -1.8, 0.0])).q)
+    seg.wrench(R, p)
+    u0 = seg._contacts[:, kernels.C_DEPTH].copy()
+    cos_alpha = np.sqrt(1.0 - seg._fac_out[:, kernels.O_SIN] ** 2)
+    assert np.all(seg._fac_out[:, kernels.O_F] > 0.0) and np.all(u0 > 1e-4)
+    c = P.contact
+    for gap in (-5e-5, 2e-5, 5e-5, 1e-4):
+        g = Segment(with_facet_gap(P, gap))
+        g.wrench(R, p)
+        for k in range(2):
+            law = kernels.contact_law(u0[k] - gap * (1.0 + cos_alpha[k]) / 2, 0.0, c.k_quadratic, c.u_transition, c.k_linear, c.b_f)[0]
+            assert g._fac_out[k, kernels.O_F] == pytest.approx(law, rel=1e-9), (gap, k)
+    with pytest.raises(ParameterError, match="no thickness"):
+        with_facet_gap(P, 1.0)

@@ -8,6 +8,8 @@ misspelled key, a missing or wrong unit, a non-finite number raise
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -214,3 +216,21 @@ def load_params(name_or_path: str | Path = DEFAULT_SET,
         facets={s: {b: FacetBody(**vals[f"facets.{s}.{b}"]) for b in ("C5", "C6")} for s in SIDES},
         path=where,
     )
+
+
+def with_facet_gap(params: SegmentParams, gap_m: float) -> SegmentParams:
+    """``params`` with every facet joint's gap widened by ``gap_m`` [m] (negative: closed): each
+    plate gap_m / 2 thinner (the cylinders' half-height, the hyperellipsoids' c; Table 2.7), so
+    a rim-on-face contact's depth (eq. 2.4) falls by gap_m (1 + cos alpha) / 2, alpha the
+    plates' angle. The residual analysis's facet-gap
+    term (:mod:`spinehil.residual.space`) and its parameter-file export change the set so."""
+    gap_m = float(gap_m)
+    if not math.isfinite(gap_m):
+        raise ParameterError(f"facet gap {gap_m!r} m: expected a finite number")
+    facets = {s: {b: dataclasses.replace(fb, half_height=fb.half_height - 0.5 * gap_m, c=fb.c - 0.5 * gap_m)
+                  for b, fb in bodies.items()} for s, bodies in params.facets.items()}
+    for s, bodies in facets.items():
+        for b, fb in bodies.items():
+            if fb.half_height <= 0.0 or fb.c <= 0.0:
+                raise ParameterError(f"facet gap {gap_m * 1e3:+.3g} mm leaves the {s} {b} facet no thickness")
+    return dataclasses.replace(params, facets=facets)

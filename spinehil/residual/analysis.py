@@ -292,7 +292,10 @@ class Engine:
             tf = (math.log if hy.log else float)
             inv = (math.exp if hy.log else float)
             f = lambda z: self.fold_scores(terms, acc_hs + [np.array([inv(z)])], chans)[2]
-            r = minimize_scalar(f, bounds=(tf(lo), tf(hi)), method="bounded", options={"xatol": 2e-3, "maxiter": 14})
+            # to 2e-3 on the log scale, or of the bracket on a linear one (a hyper in metres
+            # once had an absolute 2e-3 m, wider than its bracket, and was not refined at all)
+            xatol = 2e-3 if hy.log else 2e-3 * (hi - lo)
+            r = minimize_scalar(f, bounds=(tf(lo), tf(hi)), method="bounded", options={"xatol": xatol, "maxiter": 14})
             return np.array([inv(r.x)])
         lo = np.array([h.lo for h in t.hypers])
         hi = np.array([h.hi for h in t.hypers])

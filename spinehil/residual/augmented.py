@@ -347,8 +347,8 @@ def _vertebra_change(name: str, target: str, ps: dict) -> dict[str, tuple[str, f
     if name == "element_reference_length" and target.startswith("ligament ") and "change" in ps:
         return {f"ligaments.{target.split()[1]}.l0": ("scale", 1.0 + float(ps["change"]))}
     if name == "element_gap" and "gap [m]" in ps:
-        # a wider gap between the facet plates: each plate half as much thinner (the cylinders'
-        # half-height, the hyperellipsoids' c)
+        # a wider gap between the facet plates, in the file as the analysis had it
+        # (vertebra_model.parameters.with_facet_gap: each plate half as much thinner)
         g = float(ps["gap [m]"])
         return {**{f"{b}.half_height": ("shift", -0.5 * g) for b in FACET_BODIES},
                 **{f"{b}.c": ("shift", -0.5 * g) for b in FACET_BODIES}}

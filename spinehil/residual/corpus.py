@@ -183,7 +183,7 @@ def actuator_record(style: str, effects: dict, seed: int, duration_s: float = 60
 def _segment(effects: dict):
     from vertebra_model.model import Segment
     from vertebra_model.parameters import load_params
-    from spinehil.residual.space import gap_segment
+    from vertebra_model.parameters import with_facet_gap
     P = load_params()
     if "element_stiffness" in effects or "element_reference_length" in effects:
         ligs = []
@@ -200,10 +200,9 @@ def _segment(effects: dict):
         if "disc" in effects.get("element_stiffness", {}):
             es = effects["element_stiffness"]
             P = dataclasses.replace(P, disc=dataclasses.replace(P.disc, **{es["disc"]: getattr(P.disc, es["disc"]) * es["factor"]}))
-    seg = gap_segment(Segment)(P)
     if "element_gap" in effects:
-        seg.facet_gap = effects["element_gap"]["gap_m"]
-    return seg
+        P = with_facet_gap(P, effects["element_gap"]["gap_m"])
+    return Segment(P)
 
 
 def vertebra_record(style: str, effects: dict, seed: int, duration_s: float = 60.0) -> dict:

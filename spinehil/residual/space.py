@@ -469,33 +469,14 @@ FACET_GAP_STEP_M = 2e-5
 L0_STEP = 1e-3
 
 
-def gap_segment(seg_cls):
-    """A Segment subclass whose facet contacts start ``facet_gap`` [m] later (a wider joint
-    gap: the contact depth less the gap; a closed gap for a negative value)."""
-    from vertebra_model import kernels
-
-    class GapSegment(seg_cls):
-        facet_gap = 0.0
-
-        def _coal_contacts(self, R, t, R5s, p5s, gaps, precise):
-            super()._coal_contacts(R, t, R5s, p5s, gaps - self.facet_gap, precise)
-            if self.facet_gap and self._use["facets"]:
-                for row in self._contacts:
-                    if row[kernels.C_MODE] != kernels.MODE_NONE:
-                        row[kernels.C_DEPTH] -= self.facet_gap
-                        if row[kernels.C_DEPTH] <= 0.0:
-                            row[kernels.C_MODE] = kernels.MODE_NONE
-    return GapSegment
-
-
 def _decimated_poses(base):
-    """A gap-adjustable copy of the record's segment, the indices of every VERTEBRA_DECIMATE-th
+    """A copy of the record's segment, the indices of every VERTEBRA_DECIMATE-th
     sample (and the last), the record's length, and C5's pose (R, p [m] in K6) at those samples
     from the leave-one-out smoothed displacement."""
     from spinehil.core.spatial import bryant_matrix
     from vertebra_model.model import Segment
     seg0 = base.info["segment"]
-    seg = gap_segment(Segment)(seg0.params, seg0.facet_model)
+    seg = Segment(seg0.params, seg0.facet_model, seg0.elements)
     d = base.info["d_loo"]
     n = len(d)
     idx = np.unique(np.r_[np.arange(0, n, VERTEBRA_DECIMATE), n - 1])
@@ -544,18 +525,20 @@ def vertebra_sensitivities(base) -> dict[str, np.ndarray]:
 
 
 def vertebra_gap_change(base, gap_m: float) -> np.ndarray:
-    """The load's change (n, 6) when the facet gap widens by ``gap_m`` [m] (negative: closes),
-    the segment re-evaluated (the contact is lost or gained: no linearisation), every
-    VERTEBRA_DECIMATE-th sample, interpolated."""
+    """The load's change (n, 6) when the facet gap widens by ``gap_m`` [m] (negative: closes;
+    :func:`vertebra_model.parameters.with_facet_gap`), the segment with that gap evaluated (the
+    contact is lost or gained: no linearisation), every VERTEBRA_DECIMATE-th sample,
+    interpolated."""
+    from vertebra_model.model import Segment
+    from vertebra_model.parameters import with_facet_gap
     cache = base.info.setdefault("_gap", {})
     if "seg" not in cache:
         seg, idx, n, poses = _decimated_poses(base)
         cache.update(seg=seg, idx=idx, n=n, poses=poses)
         cache["W0"] = np.array([-seg.wrench(R, p) for R, p in cache["poses"]])
-    seg, idx, n = cache["seg"], cache["idx"], cache["n"]
-    seg.facet_gap = float(gap_m)
+    seg0, idx, n = cache["seg"], cache["idx"], cache["n"]
+    seg = Segment(with_facet_gap(seg0.params, gap_m), seg0.facet_model, seg0.elements)
     D = np.array([-seg.wrench(R, p) for R, p in cache["poses"]]) - cache["W0"]
-    seg.facet_gap = 0.0
     return np.stack([np.interp(np.arange(n), idx, D[:, j]) for j in range(6)], axis=1)
 
 
