@@ -175,11 +175,11 @@ def test_packed_constants_are_live(params):
         np.testing.assert_array_equal(seg.wrench(R, p), w0)
 
 
-def test_a_rim_on_a_face_needs_no_epa(params, monkeypatch):
-    """Cylinder pairs that coal's GJK finds overlapping: where one plate's rim lies on the other's
-    face, kernels.face_contacts gives the contact rows that coal's EPA normal would have chosen,
-    so the wrench, residual and tangent are those of asking EPA every time (fast and precise,
-    through deep contact), and between the 1.8 Nm equilibria EPA is never asked."""
+def test_a_rim_on_a_face_needs_no_coal(params, monkeypatch):
+    """Cylinder pairs not proven apart: where one plate's rim lies on the other's face,
+    kernels._face_contact gives the contact rows that coal's EPA normal would have chosen, so
+    the wrench, residual and tangent are those of asking GJK and EPA every time (fast and
+    precise, through deep contact), and between the 1.8 Nm equilibria coal is never asked."""
     rng = np.random.default_rng(7)           # the walk of test_separation_bounds_change_no_wrench
     seg = Segment(params)
     walk = _walk(seg, rng, 1200)
@@ -204,13 +204,13 @@ def test_a_rim_on_a_face_needs_no_epa(params, monkeypatch):
             setattr(pair, name, counted)
     fast = run()
     with monkeypatch.context() as m:           # as before: EPA for every pair not proven apart
-        m.setattr(kernels, "face_contacts", lambda c, wk, todo: todo)
+        m.setattr(seg, "face_rule", False)
         for pair in seg.facet_pairs:
             m.setattr(pair, "overlaps", lambda *a: True)
         ref = run()
     for a, b in zip(fast, ref):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(1.0, np.abs(b).max()))
-    # between the extension and flexion equilibria (1.8 Nm, 49 N: the HIL's range) no EPA at all
+    # between the extension and flexion equilibria (1.8 Nm, 49 N: the HIL's range) no GJK, no EPA
     ext, flx = (solve_equilibrium(seg, seg.load(np.array([0.0, 0.0, -49.0]), np.array([0.0, s, 0.0]))).q
                 for s in (-1.8, 1.8))
     calls.update(overlaps=0, collide_into=0)
@@ -218,7 +218,7 @@ def test_a_rim_on_a_face_needs_no_epa(params, monkeypatch):
     for s in np.linspace(0.0, 1.0, 200):
         seg.wrench(*seg.pose_from_q(ext + s * (flx - ext)))
         touching += int(np.any(seg._fac_out[:, kernels.O_F] > 0.0))
-    assert touching > 10 and calls["collide_into"] == 0, (touching, calls)
+    assert touching > 10 and calls == {"overlaps": 0, "collide_into": 0}, (touching, calls)
 
 
 # K5 in K6 (thesis parameter set) at one sample of the lockstep pure_moment_lateral run at 0.1 Hz:
@@ -242,5 +242,5 @@ def test_plates_just_touching_are_not_taken_apart_by_gjk_alone(monkeypatch):
     assert -7e-7 < seg._gaps[0] < -5e-7 and seg._fac_out[0, kernels.O_F] > 0.0
     for pair in ref.facet_pairs:               # as before: EPA for every pair not proven apart
         monkeypatch.setattr(pair, "overlaps", lambda *a: True)
-    monkeypatch.setattr(kernels, "face_contacts", lambda c, wk, todo: todo)
+    ref.face_rule = False
     np.testing.assert_allclose(w, ref.wrench(R, p), rtol=0, atol=1e-12)

@@ -71,10 +71,13 @@ def test_few_newtons_per_facet_under_compression_alone(results):
 
 
 def test_default_unloaded_state_is_the_neutral_pose(results):
-    """Facets touching without force, ligaments slack: nothing acts at neutral (cylinders)."""
+    """Facets touching without force, ligaments slack: nothing acts at neutral (cylinders). The
+    plates touch to the rule's 1e-9 m (calibration.touching_half_height), so a facet carries at
+    most the contact law's force at that depth (eq. 2.5)."""
     un = results["cylinder"]["unloaded_equilibrium"]
     assert all(abs(v) < 1e-9 for v in un["pose"].values()), un["pose"]
-    assert un["elements"]["facet_left"]["force_N"] == 0.0
+    c = load_params().contact
+    assert un["elements"]["facet_left"]["force_N"] <= c.k_quadratic * 1e-9 ** 2
     assert all(un["elements"][n]["force_N"] == 0.0 for n in ("ALL", "PLL", "FL", "ISL", "CL_left"))
 
 

@@ -205,8 +205,8 @@ class FacetPair:
         """coal's GJK alone at the world pose (R5, p5) of the C5 facet: may the shapes overlap?
         False only where GJK proves them apart by more than its tolerance (``overlap_result``
         keeps the distance bound): within it, GJK alone answered "apart" for plates 0.6 um into
-        each other, which coal's EPA finds. A rim on a face then needs no EPA
-        (:func:`vertebra_model.kernels.face_contacts`)."""
+        each other, which coal's EPA finds. A rim on a face needs neither
+        (:func:`vertebra_model.kernels._face_contact`)."""
         tf5, res = self.tf5, self.overlap_result
         req = self.overlap_request[0 if precise else 1]
         tf5.setTransform(R5, p5)

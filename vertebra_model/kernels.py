@@ -382,39 +382,30 @@ def _rim_on_face(f, g, edge5):
 
 
 @njit(cache=True)
-def face_contacts(c, wk, todo):
-    """The contact rows of the cylinder pairs in the bit mask ``todo`` (pairs coal's GJK found
-    overlapping) where the contact is a rim on a face, without coal's EPA. Of the two candidates
-    (:func:`_rim_on_face`), the one of the lesser overlap is taken (the penetration depth is
-    the least overlap over all directions) when that overlap is positive, less than the other's
-    by more than :data:`FACE_TIE_M`, and no larger than its rim point's margin on the face (a
+def _face_contact(f, g, row):
+    """A cylinder pair's contact row where the contact is a rim on a face, without coal (the facet
+    row f, :func:`_facet_poses_into`; geometry row g). Of the two candidates
+    (:func:`_rim_on_face`), the one of the lesser overlap is taken (the penetration depth is the
+    least overlap over all directions) when that overlap is positive, less than the other's by
+    more than :data:`FACE_TIE_M`, and no larger than its rim point's margin on the face (a
     sideways escape would be no shorter) nor than either plate's half thickness (nor would an
     escape through the other side): then it is the face coal's EPA normal chooses in
     :func:`cylinder_contact`, and the depth, force direction and witness are those of eq. 2.4
-    there. Returns the bit mask of the pairs left to coal's EPA (a rim on a rim, a near tie, a
-    contact deeper than its margin)."""
-    n_l, n_f = int(c[0, 0]), int(c[0, 1])
-    geo = constants(c)[12]
-    views = scratch(wk, n_l, n_f)
-    rows, contacts = views[3], views[5]
-    left = 0
-    for k in range(n_f):
-        if not (todo >> k) & 1:
-            continue
-        d5, m5, f5, e5 = _rim_on_face(rows[k], geo[k], True)
-        d6, m6, f6, e6 = _rim_on_face(rows[k], geo[k], False)
-        if d6 < d5:
-            d5, m5, f5, e5, d6 = d6, m6, f6, e6, d5
-        if not (0.0 < d5 <= min(m5, geo[k, G_H5], geo[k, G_H6]) and d6 - d5 > FACE_TIE_M):
-            left |= 1 << k
-            continue
-        row = contacts[k]
-        row[C_MODE] = MODE_CYLINDER
-        row[C_DEPTH] = d5
-        for i in range(3):
-            row[C_N + i] = -f5[i]                 # as coal gives it: from C5 to C6
-            row[C_W5 + i] = e5[i]
-    return left
+    there. Such a rim point lies inside the other plate, so the pair overlaps, and coal's GJK
+    need not be asked either. False (the row untouched) for a rim on a rim, a near tie, a
+    contact deeper than its margin, or plates that may be apart: those are coal's."""
+    d5, m5, f5, e5 = _rim_on_face(f, g, True)
+    d6, m6, f6, e6 = _rim_on_face(f, g, False)
+    if d6 < d5:
+        d5, m5, f5, e5, d6 = d6, m6, f6, e6, d5
+    if not (0.0 < d5 <= min(m5, g[G_H5], g[G_H6]) and d6 - d5 > FACE_TIE_M):
+        return False
+    row[C_MODE] = MODE_CYLINDER
+    row[C_DEPTH] = d5
+    for i in range(3):
+        row[C_N + i] = -f5[i]                 # as coal gives it: from C5 to C6
+        row[C_W5 + i] = e5[i]
+    return True
 
 
 # ----------------------------------------------------------------- assembly
@@ -837,41 +828,50 @@ def hil_wrench(twist, has_twist, p_K6_K5, c, wk):
 
 
 @njit(cache=True)
-def _apart(c, wk):
-    """True where the facets need no coal at the scratch's pose: they are off, or every pair's
-    distance bound is positive (then each contact row is set to MODE_NONE)."""
+def _resolve(c, wk, use_face_rule):
+    """The facet contacts coal need not be asked for at the scratch's pose: a pair whose distance
+    bound is positive is apart (MODE_NONE); with ``use_face_rule``, a cylinder pair whose rim
+    lies on the other's face is in contact (:func:`_face_contact`). Returns the bit mask of the
+    pairs left to coal (0: none; every pair where the facets are off)."""
     n_l, n_f = int(c[0, 0]), int(c[0, 1])
     if c[1, 8] < 0.5:
-        return True
+        return 0
+    consts = constants(c)
+    geo, cylinder = consts[12], consts[14]
     views = scratch(wk, n_l, n_f)
     rows, contacts = views[3], views[5]
+    left = 0
     for k in range(n_f):
-        if not rows[k, 12] > 0.0:
-            return False
-    for k in range(n_f):
-        contacts[k, C_MODE] = MODE_NONE
-    return True
+        if rows[k, 12] > 0.0:
+            contacts[k, C_MODE] = MODE_NONE
+        elif not (use_face_rule and cylinder[k] > 0.5 and _face_contact(rows[k], geo[k], contacts[k])):
+            left |= 1 << k
+    return left
 
 
 @njit(cache=True)
-def hil_wrench_apart(R_K6_K5, p_K6_K5, twist, has_twist, c, wk, use_separations):
-    """:func:`prepare_pose` then, where no facet pair needs coal (:func:`_apart`), :func:`hil_wrench`
-    in the same call: (0, -) for a non-finite pose or twist, (1, wrench) done, (2, -) coal is
-    needed (the pose is prepared: ask coal, then :func:`hil_wrench`)."""
+def hil_wrench_or_coal(R_K6_K5, p_K6_K5, twist, has_twist, c, wk, use_separations, use_face_rule):
+    """:func:`prepare_pose`, :func:`_resolve`, then, where coal is needed for no pair,
+    :func:`hil_wrench` in the same call: (0, 0, -) for a non-finite pose or twist, (1, 0,
+    wrench) done, (2, pairs, -) coal is needed for the pairs in the bit mask (the pose is
+    prepared: ask coal for them, then :func:`hil_wrench`)."""
     if not prepare_pose(R_K6_K5, p_K6_K5, twist, c, wk, use_separations):
-        return 0, np.zeros(6)
-    if not _apart(c, wk):
-        return 2, np.zeros(6)
-    return 1, hil_wrench(twist, has_twist, p_K6_K5, c, wk)
+        return 0, 0, np.zeros(6)
+    left = _resolve(c, wk, use_face_rule)
+    if left:
+        return 2, left, np.zeros(6)
+    return 1, 0, hil_wrench(twist, has_twist, p_K6_K5, c, wk)
 
 
 @njit(cache=True)
-def assemble_apart(qin, v, load, tangent, c, wk, use_separations):
-    """:func:`prepare_q` then, where no facet pair needs coal (:func:`_apart`), :func:`assemble` in
-    the same call: (True, tau, K, w, scale, J); (False, ...) where coal is needed (the pose is
-    prepared: ask coal, then :func:`assemble`)."""
+def assemble_or_coal(qin, v, load, tangent, c, wk, use_separations, use_face_rule):
+    """:func:`prepare_q`, :func:`_resolve`, then, where coal is needed for no pair,
+    :func:`assemble` in the same call: (0, tau, K, w, scale, J); (pairs, ...) where coal is
+    needed for the pairs in the bit mask (the pose is prepared: ask coal for them, then
+    :func:`assemble`)."""
     prepare_q(qin, c, wk, use_separations)
-    if not _apart(c, wk):
-        return False, np.zeros(6), np.zeros((6, 6)), np.zeros(6), 0.0, np.zeros((6, 6))
+    left = _resolve(c, wk, use_face_rule)
+    if left:
+        return left, np.zeros(6), np.zeros((6, 6)), np.zeros(6), 0.0, np.zeros((6, 6))
     tau, K, w, scale, J = assemble(v, load, tangent, c, wk)
-    return True, tau, K, w, scale, J
+    return 0, tau, K, w, scale, J

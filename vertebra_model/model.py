@@ -203,6 +203,9 @@ class Segment:
         # skip coal while the last separation it reported, less the motion since, proves a facet
         # pair apart (kernels._facets_and_bounds); False: ask coal whenever no plane proves it
         self.separation_bounds = True
+        # a cylinder rim on the other plate's face without coal (kernels._face_contact); False:
+        # coal's GJK and EPA for every pair not proven apart (the reference of the tests)
+        self.face_rule = True
         self._no_load = np.zeros(10)
         self._zero6 = np.zeros(6)
         self._fid_K5 = self.model.getFrameId("K5")
@@ -286,46 +289,39 @@ class Segment:
         return kernels.disc_force(q, v, self._disc_k[0], self._disc_k[1], self._disc_k[2])[0]
 
     def _forces(self, q, v, tangent, load, precise=True):
-        """Joint pose and facet poses (compiled), coal contacts, then the compiled assembly
-        (kernels.tissue_forces): (tau, K, point-force wrench, force scale, J)."""
+        """Joint pose and facet poses (compiled), coal's contacts where needed, then the compiled
+        assembly (kernels.tissue_forces): (tau, K, point-force wrench, force scale, J)."""
         load_row = self._no_load if load is None else (load if isinstance(load, np.ndarray) else load.row)
-        apart, tau, K, w, scale, J = kernels.assemble_apart(q, v, load_row, tangent, self._const, self._work,
-                                                            self.separation_bounds)
-        if apart:
+        left, tau, K, w, scale, J = kernels.assemble_or_coal(q, v, load_row, tangent, self._const, self._work,
+                                                             self.separation_bounds, self.face_rule)
+        if not left:
             return tau, K, w, scale, J
-        self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
+        self._coal_contacts(left, precise)
         return kernels.assemble(v, load_row, tangent, self._const, self._work)
 
-    def _coal_contacts(self, R, t, R5s, p5s, gaps, precise):
-        """Fill the per-facet contact rows from coal (and the hyperellipsoid refinement).
-
-        gaps: per facet a lower bound of the distance between the facets [m]; where it is
-        positive the pair is apart and coal is not asked. Where coal finds a pair apart, its
-        distance bound and the C5 facet's pose are kept for the next bounds. Cylinders: coal's
-        GJK says whether the pair overlaps; a rim on a face then takes its depth from eq. 2.4
-        (:func:`~vertebra_model.kernels.face_contacts`), any other contact from coal's EPA.
-        """
-        if not self._use["facets"]:
-            return
-        contacts, given = self._contacts, self._given
-        cylinder = self.facet_model == "cylinder"
-        overlapping = 0                # cylinder pairs coal's GJK found overlapping (bit mask)
+    def _coal_contacts(self, todo: int, precise: bool) -> None:
+        """Fill the contact rows of the facet pairs in the bit mask ``todo`` from coal (and the
+        hyperellipsoid refinement): the pairs the compiled kernels left (kernels._resolve: not
+        proven apart, no rim on a face). Cylinders: coal's GJK says whether the pair overlaps
+        (where apart, its distance bound and the C5 facet's pose are kept for the next bounds),
+        its EPA gives the contact. Hyperellipsoids: coal's contact on the hulls, refined."""
+        R5s, p5s, contacts, given = self._R5s, self._p5s, self._contacts, self._given
         for k, pair in enumerate(self.facet_pairs):
+            if not (todo >> k) & 1:
+                continue
             row = contacts[k]
-            if gaps[k] > 0.0:          # proven apart: no need to ask coal
-                row[kernels.C_MODE] = kernels.MODE_NONE
-                continue
-            if cylinder:
-                row[kernels.C_MODE] = kernels.MODE_NONE
-                if pair.overlaps(R5s[k], p5s[k], precise):
-                    overlapping |= 1 << k
-                else:
+            row[kernels.C_MODE] = kernels.MODE_NONE
+            if self.facet_model == "cylinder":
+                if not pair.overlaps(R5s[k], p5s[k], precise):
                     self._remember_separation(k, pair.overlap_result, R5s[k], p5s[k])
+                elif pair.collide_into(R5s[k], p5s[k], precise, row):
+                    row[kernels.C_MODE] = kernels.MODE_CYLINDER
+                else:
+                    self._remember_separation(k, pair.result, R5s[k], p5s[k])
                 continue
-            raw = pair.coal_contact(R, t, R5s[k], p5s[k], precise)
+            raw = pair.coal_contact(self._R_J, self._p_J, R5s[k], p5s[k], precise)
             g = None if raw is None else pair.refine_hyperellipsoid(raw[4], raw[5], raw[1], 0.0)
             if g is None:
-                row[kernels.C_MODE] = kernels.MODE_NONE
                 if raw is None:
                     self._remember_separation(k, pair.result, R5s[k], p5s[k])
                 continue
@@ -335,15 +331,6 @@ class Segment:
             row[kernels.C_W5:kernels.C_W5 + 3] = g.witness_C5
             given[k, 0:3], given[k, 3:6] = g.normal, g.point
             given[k, 6:24], given[k, 24:42] = g.dpoint.ravel(), g.dnormal.ravel()
-        if overlapping:                # a rim on a face needs no EPA; the others ask coal's
-            epa = kernels.face_contacts(self._const, self._work, overlapping)
-            for k, pair in enumerate(self.facet_pairs):
-                if (epa >> k) & 1:
-                    row = contacts[k]
-                    touching = pair.collide_into(R5s[k], p5s[k], precise, row)
-                    row[kernels.C_MODE] = kernels.MODE_CYLINDER if touching else kernels.MODE_NONE
-                    if not touching:
-                        self._remember_separation(k, pair.result, R5s[k], p5s[k])
 
     def _remember_separation(self, k: int, res, R5: np.ndarray, p5: np.ndarray) -> None:
         """Keep the distance bound coal found for a pair it found apart (its collision result
@@ -369,13 +356,13 @@ class Segment:
         non-finite pose or twist, SolverError where the result is not finite (coal failed).
         """
         tw = self._zero6 if twist is None else twist
-        status, w = kernels.hil_wrench_apart(R_K6_K5, p_K6_K5, tw, twist is not None, self._const, self._work,
-                                             self.separation_bounds)
+        status, left, w = kernels.hil_wrench_or_coal(R_K6_K5, p_K6_K5, tw, twist is not None, self._const,
+                                                     self._work, self.separation_bounds, self.face_rule)
         if status == 1:
             return w
         if status == 0:
             raise InputError(f"wrench: non-finite pose or twist (p = {p_K6_K5}, twist = {twist})")
-        self._coal_contacts(self._R_J, self._p_J, self._R5s, self._p5s, self._gaps, precise)
+        self._coal_contacts(left, precise)
         return kernels.hil_wrench(tw, twist is not None, p_K6_K5, self._const, self._work)
 
     def elastic_energy(self, q: np.ndarray) -> float:
