@@ -5,7 +5,9 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
 
@@ -381,3 +383,42 @@ def test_a_stopped_process_is_seen_by_the_launchers_watch_before_any_lease(tmp_p
         assert sup["reason"] == "process recorder stopped (the launcher's watch)", sup
     else:
         assert res["processes"]["rig"]["hold"]["reason"] == "the controller stopped (the launcher's watch)", res
+
+
+def test_the_launchers_lifeline_reports_a_killed_child_without_sigchld():
+    """ChildWatch.spawn gives each child a lifeline (spinehil.hil.lifeline): with no SIGCHLD
+    handler installed, a child that holds its lifeline and is killed is reported exited, once,
+    on the watch pipe; a stop is not a death; a child that exits by itself is reported too."""
+    from spinehil.hil.launcher import ChildWatch
+    from spinehil.hil.lifeline import Lifeline
+    if Lifeline.create() is None:
+        pytest.skip("no robust process-shared mutex on this platform")
+    hold = ("import sys, time; from spinehil.hil.lifeline import hold; "
+            "assert hold(int(sys.argv[sys.argv.index('--lifeline-fd') + 1])); time.sleep(float(sys.argv[1]))")
+    watch = ChildWatch({})
+    r = watch.pipe()
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            killed = watch.spawn("killed", ["-c", hold, "60"], Path(d) / "killed.log")
+            done = watch.spawn("done", ["-c", hold, "0.5"], Path(d) / "done.log")
+
+            def seen(line, timeout_s=10.0):
+                t_end = time.monotonic() + timeout_s
+                while line not in [x for _, x in watch.events] and time.monotonic() < t_end:
+                    time.sleep(0.01)
+                return [x for _, x in watch.events]
+            assert seen("done exited") == ["done exited"]
+            assert done.wait(timeout=5) == 0
+            killed.send_signal(signal.SIGSTOP)
+            time.sleep(0.3)
+            assert [x for _, x in watch.events] == ["done exited"]        # stopped, not dead
+            killed.send_signal(signal.SIGKILL)
+            assert seen("killed exited") == ["done exited", "killed exited"]
+            assert killed.wait(timeout=5) == -signal.SIGKILL
+            watch.check()                      # the exit, seen again by waitid: no second line
+            assert [x for _, x in watch.events] == ["done exited", "killed exited"]
+            os.set_blocking(r, False)
+            assert os.read(r, 4096).decode().split() == ["done", "exited", "killed", "exited"]
+    finally:
+        watch.close()
+        os.close(r)

@@ -18,12 +18,14 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from spinehil.core.errors import InputError
+from spinehil.hil.lifeline import Lifeline
 from spinehil.hil.messages import STATES, Codec, keys, new_run_id, supervisor_watch_s
 from spinehil.hil.transport import new_key_file, session
 
@@ -68,14 +70,15 @@ def _spawn(args: list[str], log: Path, nice: int = 0, pass_fds: tuple = ()) -> s
 
 class ChildWatch:
     """The launcher's watch of the processes it started: the kernel tells a parent at once
-    (SIGCHLD) when a child stops (SIGSTOP, SIGTSTP, a debugger) or dies, which its peers learn
-    only from a lease or a deadline. Each such change is written, one line ``NAME stopped`` or
-    ``NAME exited``, to every process given a watch pipe (:meth:`pipe`, the process's
-    ``--watch-fd``): the supervisor goes safe on any, the controller trips on one of the
-    processes that feed it, the rig holds when it is the controller (docs/interfaces.md, "Local
-    process watch"). A child's status is only looked at (``waitid`` with ``WNOWAIT``), never
-    taken, so ``Popen.poll`` still sees the exit. Installed only from the main thread (a signal
-    handler); elsewhere the leases and deadlines alone watch."""
+    (SIGCHLD) when a child stops (SIGSTOP, SIGTSTP, a debugger), and each child it starts holds
+    a lifeline (:mod:`spinehil.hil.lifeline`) that says at once when it dies; its peers learn
+    of either only from a lease or a deadline. Each such change is written, one line
+    ``NAME stopped`` or ``NAME exited``, to every process given a watch pipe (:meth:`pipe`, the
+    process's ``--watch-fd``): the supervisor goes safe on any, the controller trips on one of
+    the processes that feed it, the rig holds when it is the controller (docs/interfaces.md,
+    "Local process watch"). A child's status is only looked at (``waitid`` with ``WNOWAIT``),
+    never taken, so ``Popen.poll`` still sees the exit. The SIGCHLD handler is installed only
+    from the main thread; elsewhere the lifelines, leases and deadlines watch."""
 
     def __init__(self, procs: dict[str, subprocess.Popen]):
         self.procs = procs
@@ -84,6 +87,8 @@ class ChildWatch:
         self.events: list[tuple[int, str]] = []     # (when seen [ns, time.time_ns], line)
         self.previous = None
         self.installed = False
+        self.closed = False
+        self._lock = threading.RLock()    # the SIGCHLD handler (main thread) and the lifelines' threads
 
     def pipe(self) -> int:
         """A new watch pipe: returns its read end, to pass to one process (``pass_fds``) and then
@@ -93,13 +98,30 @@ class ChildWatch:
         self.fds.append(w)
         return r
 
-    def spawn(self, args: list[str], log: Path) -> subprocess.Popen:
-        """:func:`_spawn` a process that reads the watch: a pipe of its own, as ``--watch-fd``."""
-        fd = self.pipe()
+    def spawn(self, name: str, args: list[str], log: Path, reads_watch: bool = False) -> subprocess.Popen:
+        """:func:`_spawn` the process ``name`` with a lifeline (``--lifeline-fd``) and, with
+        ``reads_watch``, a watch pipe of its own (``--watch-fd``); it joins :attr:`procs`."""
+        line = Lifeline.create()
+        watch_fd = self.pipe() if reads_watch else None
+        extra = [*(["--lifeline-fd", str(line.fd)] if line is not None else []),
+                 *(["--watch-fd", str(watch_fd)] if watch_fd is not None else [])]
+        fds = tuple(fd for fd in (line.fd if line is not None else None, watch_fd) if fd is not None)
         try:
-            return _spawn([*args, "--watch-fd", str(fd)], log, pass_fds=(fd,))
+            p = _spawn([*args, *extra], log, pass_fds=fds)
         finally:
-            os.close(fd)
+            if watch_fd is not None:
+                os.close(watch_fd)
+            if line is not None:
+                line.close_fd()
+        self.procs[name] = p
+        if line is not None:
+            threading.Thread(target=self._follow, args=(name, p, line), name=f"lifeline-{name}",
+                             daemon=True).start()
+        return p
+
+    def _follow(self, name: str, p: subprocess.Popen, line: Lifeline) -> None:
+        if line.wait(lambda: p.poll() is None and not self.closed):
+            self._report({name: "exited"})
 
     def install(self) -> bool:
         import signal
@@ -113,38 +135,51 @@ class ChildWatch:
     def check(self) -> list[str]:
         """Look at every child; report and return the lines of those that stopped or died since
         the last look (a stopped child resumed and stopped again is reported again)."""
-        lines = []
+        codes = {}
         for name, p in list(self.procs.items()):
             if self.state.get(name) == "exited":
                 continue
             try:
                 r = os.waitid(os.P_PID, p.pid, os.WEXITED | os.WSTOPPED | os.WNOHANG | os.WNOWAIT)
             except ChildProcessError:      # already reaped (Popen.poll): it exited
-                code = "exited"
+                codes[name] = "exited"
             else:
-                code = None if r is None else "stopped" if r.si_code in (os.CLD_STOPPED, os.CLD_TRAPPED) \
+                codes[name] = None if r is None else "stopped" if r.si_code in (os.CLD_STOPPED, os.CLD_TRAPPED) \
                     else "exited"
-            if code is not None and code != self.state.get(name):
-                lines.append(f"{name} {code}")
-                self.events.append((time.time_ns(), lines[-1]))
-            self.state[name] = code
-        for line in lines:
-            for w in self.fds:
-                try:
-                    os.write(w, (line + "\n").encode())
-                except OSError:            # that watcher is gone or its pipe full: it has its deadlines
-                    pass
-        return lines
+        return self._report(codes)
+
+    def _report(self, codes: dict[str, str | None]) -> list[str]:
+        """Record each process's new state (None: running) and write a line for each change."""
+        with self._lock:
+            if self.closed:
+                return []
+            lines = []
+            for name, code in codes.items():
+                if self.state.get(name) == "exited":
+                    continue
+                if code is not None and code != self.state.get(name):
+                    lines.append(f"{name} {code}")
+                    self.events.append((time.time_ns(), lines[-1]))
+                self.state[name] = code
+            for line in lines:
+                for w in self.fds:
+                    try:
+                        os.write(w, (line + "\n").encode())
+                    except OSError:        # that watcher is gone or its pipe full: it has its deadlines
+                        pass
+            return lines
 
     def close(self) -> None:
         """Stop watching (before the run's processes are stopped at its end)."""
         import signal
-        if self.installed:
-            signal.signal(signal.SIGCHLD, signal.SIG_DFL if self.previous is None else self.previous)
-            self.installed = False
-        for w in self.fds:
-            os.close(w)
-        self.fds = []
+        with self._lock:
+            self.closed = True
+            if self.installed:
+                signal.signal(signal.SIGCHLD, signal.SIG_DFL if self.previous is None else self.previous)
+                self.installed = False
+            for w in self.fds:
+                os.close(w)
+            self.fds = []
 
 
 def wait_ready(proc: subprocess.Popen, log: Path, name: str, timeout_s: float) -> None:
@@ -230,16 +265,16 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         procs["router"] = _spawn(["-m", "spinehil.hil.realtime", "router", "--listen", ep, "--key-file", str(key_file)],
                                  out / "router.log")
         time.sleep(0.3)
-    procs["supervisor"] = watch.spawn(["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
-                                     "--run-id", run_id.hex(),
-                                     *(["--zenoh-mode", "client", "--connect", ep] if router else sup_links),
-                                     "--protocol", protocol_name, "--mode", mode,
-                                     "--expect", ",".join(process_name(n) for n in nodes),
-                                     "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
-                                     "--linger", str(linger_s),
-                                     *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
-                                       if rt_priority and "supervisor" in RT_PRIORITY else [])],
-                                     out / "supervisor.log")
+    watch.spawn("supervisor", ["-m", "spinehil.hil.realtime", "supervisor", "--rig", rig, "--key-file", str(key_file),
+                "--run-id", run_id.hex(),
+                *(["--zenoh-mode", "client", "--connect", ep] if router else sup_links),
+                "--protocol", protocol_name, "--mode", mode,
+                "--expect", ",".join(process_name(n) for n in nodes),
+                "--start-delay", "1.0", "--deadline-ms", str(deadline_ms),
+                "--linger", str(linger_s),
+                *(["--rt-priority", str(RT_PRIORITY["supervisor"])]
+                  if rt_priority and "supervisor" in RT_PRIORITY else [])],
+                out / "supervisor.log", reads_watch=True)
     wait_ready(procs["supervisor"], out / "supervisor.log", "supervisor", timeout_s)
     # the Foxglove live view (niced; outside procs, the run does not wait for it) starts up while
     # the others do: it reads the recording once the recorder makes it, and serves before the run starts
@@ -268,7 +303,7 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
             args = ["-m", "spinehil.hil.realtime", n, *common, *timing, "--protocol", protocol_name, *(["--models", str(models)] if models else []),
                     *(["--calibration", str(calibration)] if calibration and n == "controller" else []), *rt[n]]
         args += ["--connect", ep] if router else peer_links(mesh)
-        procs[n] = (watch.spawn if n in ("rig", "controller") else _spawn)(args, out / f"{n}.log")
+        watch.spawn(n, args, out / f"{n}.log", reads_watch=n in ("rig", "controller"))
         if n != names[-1]:
             wait_ready(procs[n], out / f"{n}.log", n, timeout_s)
     summary: dict = {"protocol": proto.name, "mode": mode, "rig": rig, "facets": facets, "out": str(out),

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from spinehil.hil.lifeline import hold
 from spinehil.hil.messages import FLAG_TAKEOVER, HEARTBEAT_S, Codec, keys, new_run_id, parse_run_id
 from spinehil.hil.transport import DEFAULT_PORT, read_key, route, session, wait_for_links
 
@@ -293,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority 1-99 for this process's loop thread once it has started "
                          "(Linux, needs CAP_SYS_NICE); 0: the normal scheduler")
+    ap.add_argument("--lifeline-fd", type=int,
+                    help="the launcher's lifeline of this process (spinehil.hil.lifeline), held for its life")
     ap.add_argument("--watch-fd", type=int,
                     help="supervisor, controller, rig: the read end of the launcher's watch pipe, lines 'NAME stopped' or "
                          "'NAME exited' about the processes it started (docs/interfaces.md, Local process watch)")
@@ -300,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the stream deadline [ms]: the controller's sensors, wrench and state, the rig's "
                          "valves, the supervisor's heartbeats (and status, twice it)")
     a = ap.parse_args(argv)
+    hold(a.lifeline_fd)
     key = read_key(a.key_file)
     if a.node == "router":
         return route(a.listen or [f"tcp/127.0.0.1:{DEFAULT_PORT}"], a.connect, key)

@@ -66,6 +66,7 @@ import numpy as np
 from spinehil.core.channels import write_csv
 from spinehil.core.errors import InputError, SpinehilError
 from spinehil.core.files import write_atomic, write_text
+from spinehil.hil.lifeline import hold
 from spinehil.hil.messages import (DEADLINE_S, FLAG_TAKEOVER, HEADER, HEARTBEAT_S, LAYOUTS, MAGIC, NO_RUN, RUN_ID_LEN, TAG_LEN, VERSION,
                                    PUBLISHERS, Codec, Message, body_size, keys, layout, parse_run_id, schema, stream_of_key,
                                    supervisor_watch_s)
@@ -1243,6 +1244,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--loop-nice", type=int, default=0,
                    help="lower the priority of the recorder's Python loop (drain and write) by this nice "
                         "increment, 0-19, and not that of Zenoh's threads (default 0)")
+    r.add_argument("--lifeline-fd", type=int,
+                   help="the launcher's lifeline of this process (spinehil.hil.lifeline), held for its life")
     r.add_argument("--queue", type=int, default=QUEUE_SAMPLES,
                    help="samples of each stream the recorder may fall behind; beyond, the oldest are dropped "
                         "(and counted)")
@@ -1274,6 +1277,7 @@ def main(argv: list[str] | None = None) -> int:
         run_id = parse_run_id(args.run_id) if getattr(args, "run_id", None) else None
         allow = getattr(args, "allow_unauthenticated", False)
         if args.cmd == "record":
+            hold(args.lifeline_fd)
             if not 1.0 <= args.lease_ms <= 3.6e6:         # NaN fails too
                 raise InputError(f"--lease-ms {args.lease_ms}: must be from 1 to 3600000 ms")
             if not 0 <= args.loop_nice <= 19:
