@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from spinehil.core.errors import InputError
-from spinehil.hil.lifeline import Lifeline
+from spinehil.hil.lifeline import Lifeline, available as lifelines_available
 from spinehil.hil.messages import STATES, Codec, keys, new_run_id, supervisor_watch_s
+from spinehil.hil.nodes import RECORDER_HEARTBEAT_S
 from spinehil.hil.transport import new_key_file, session
 
 
@@ -39,6 +40,12 @@ RT_PRIORITY = {"controller": 80, "rig": 70}
 # falls behind by more than a SIGKILL may lose (one flush, 100 ms) (docs/hil.md, "Cheaper hot
 # paths, recorder niced"). Zenoh's threads keep nice 0: their keep-alives hold its lease.
 RECORDER_LOOP_NICE = 10
+# A recorder the launcher starts is watched by it (a stop through SIGCHLD, a death through its
+# lifeline, within a few ms), so its Zenoh lease need only catch one that hangs unstopped: as
+# long as the supervisor's heartbeat backstop for it (its queues hold ~1 s). The 50 ms lease
+# of a recorder started by hand (supervisor_watch_s) ended demo runs under load for nothing
+# (docs/hil.md, "The lifeline").
+WATCHED_RECORDER_LEASE_S = RECORDER_HEARTBEAT_S
 
 
 def free_port() -> int:
@@ -289,7 +296,8 @@ def run_hil(protocol_name: str, out: str | Path, mode: str | None = None, rig: s
         if n == "recorder":
             args = ["-m", "spinehil.hil.recorder", *common, "--out", str(out), "--meta", f"protocol={proto.name}",
                     "--meta", f"mode={mode}", "--meta", f"model={facets}", "--meta", "loop_dt [s]=0.001",
-                    "--lease-ms", str(1e3 * supervisor_watch_s(1e-3 * deadline_ms)),
+                    "--lease-ms", str(1e3 * (WATCHED_RECORDER_LEASE_S if lifelines_available()
+                                             else supervisor_watch_s(1e-3 * deadline_ms))),
                     "--loop-nice", str(0 if rt_priority else RECORDER_LOOP_NICE)]
         elif n == "rig":
             args = ["-m", "spinehil.hil.realtime", "rig", *common, *timing, "--mode", mode, "--effects", effects,

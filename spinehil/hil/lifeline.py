@@ -43,6 +43,11 @@ def _address(m: mmap.mmap) -> int:
     return ctypes.addressof(ctypes.c_char.from_buffer(m))
 
 
+def available() -> bool:
+    """Whether this platform gives lifelines (:meth:`Lifeline.create` returns one)."""
+    return _libc() is not None and hasattr(os, "memfd_create")
+
+
 class Lifeline:
     """The launcher's end of one process's lifeline."""
 
@@ -54,9 +59,9 @@ class Lifeline:
     def create(cls) -> "Lifeline | None":
         """A new lifeline (a memfd holding an initialised robust, process-shared mutex), or None
         where the platform has none."""
-        libc = _libc()
-        if libc is None or not hasattr(os, "memfd_create"):
+        if not available():
             return None
+        libc = _libc()
         fd = os.memfd_create("spinehil-lifeline", 0)       # not inherited unless passed
         try:
             os.ftruncate(fd, _PAGE)
