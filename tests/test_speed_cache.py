@@ -2,6 +2,9 @@
 Performance): the separation bounds that skip coal, the compiled joint Jacobians and solve,
 the packed constants."""
 
+import subprocess
+import sys
+
 import coal
 import numpy as np
 import pinocchio as pin
@@ -244,3 +247,32 @@ def test_plates_just_touching_are_not_taken_apart_by_gjk_alone(monkeypatch):
         monkeypatch.setattr(pair, "overlaps", lambda *a: True)
     ref.face_rule = False
     np.testing.assert_allclose(w, ref.wrench(R, p), rtol=0, atol=1e-12)
+
+
+WARM_UP_CHECK = """
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from vertebra_model import kernels
+from vertebra_model.model import Segment
+seg = Segment()
+seg.warm_up()
+disp = {n: f for n, f in vars(kernels).items() if isinstance(f, CPUDispatcher)}
+before = {n: len(f.signatures) for n, f in disp.items()}
+for ry in np.linspace(-0.12, 0.12, 241):      # through neutral, where the plates tie, and the facets
+    q = np.array([0.0, 0.0, -2e-4, 0.0, ry, 0.0])
+    R, p = seg.pose_from_q(q)
+    seg.wrench(R, p, np.zeros(6))
+    seg.static_residual(q, seg.load(np.zeros(3), np.zeros(3)).row)
+print([n for n in disp if len(disp[n].signatures) != before[n]])
+"""
+
+
+def test_the_warm_up_reaches_every_kernel_of_the_hot_paths():
+    """Segment.warm_up (the model process calls it before its loop): in a fresh process no kernel
+    is compiled or loaded afterwards on a sweep through extension and flexion, the ties at
+    neutral that the rim-on-face rule leaves to coal included. A kernel first met mid-run
+    (the one after coal, once nearly every contact went without it) stalled the demo's model
+    66-75 ms at its first tie, past the wrench deadline."""
+    out = subprocess.run([sys.executable, "-c", WARM_UP_CHECK], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout

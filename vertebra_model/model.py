@@ -365,6 +365,25 @@ class Segment:
         self._coal_contacts(left, precise)
         return kernels.hil_wrench(tw, twist is not None, p_K6_K5, self._const, self._work)
 
+    def warm_up(self) -> None:
+        """Call each compiled kernel of the hot paths once: numba compiles or loads a kernel at
+        its first call (20-75 ms from its cache, seconds after an edit), which mid-run stalls
+        the model past the wrench deadline. The wrench (with and without a twist) and the
+        residual with its tangent, apart and in contact, with the rim-on-face rule and through
+        coal (the kernels after coal are met only at a contact the rule leaves, which may come
+        late in a run). Leaves no state behind (the separations seen are forgotten)."""
+        rule = self.face_rule
+        try:
+            for self.face_rule in (True, False):
+                for q in (np.zeros(6), np.array([0.0, 0.0, -3e-4, 0.0, -0.15, 0.0])):
+                    R, p = self.pose_from_q(q)
+                    self.wrench(R, p, self._zero6)
+                    self.wrench(R, p)
+                    self.static_residual(q, self._no_load)
+        finally:
+            self.face_rule = rule
+            self._sep[:, 0] = 0.0
+
     def elastic_energy(self, q: np.ndarray) -> float:
         """Elastic potential of disc springs, ligaments and facets [J] (for gradient checks).
 

@@ -424,6 +424,8 @@ def _warm_up_model(node) -> None:
         # a pose off neutral, moving: the coupling takes Newton steps (compiled on first use)
         pose = np.concatenate([node.g.p_EE0, [0.0, 0.01 * (k % 2), 0.0]])
         node.target(pose, np.zeros(6), k * 1e-3)
+    if hasattr(node.tissues, "warm_up"):      # the tissues' kernels that these poses do not reach
+        node.tissues.warm_up()
 
 
 def realtime_priority(priority: int) -> int | None:
