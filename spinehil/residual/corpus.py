@@ -182,8 +182,7 @@ def actuator_record(style: str, effects: dict, seed: int, duration_s: float = 60
 
 def _segment(effects: dict):
     from vertebra_model.model import Segment
-    from vertebra_model.parameters import load_params
-    from vertebra_model.parameters import with_facet_gap
+    from vertebra_model.parameters import load_params, with_facet_gap
     P = load_params()
     if "element_stiffness" in effects or "element_reference_length" in effects:
         ligs = []

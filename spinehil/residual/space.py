@@ -465,7 +465,6 @@ DISC_DIRECTIONS = {          # name -> [(row, column)] of kernels' disc arrays (
     "k_phix": [(0, 3), (1, 3)], "k_phiy+": [(0, 4)], "k_phiy-": [(1, 4)], "k_phiz": [(0, 5), (1, 5)],
 }
 VERTEBRA_DECIMATE = 5        # element sensitivities every 5th sample (20 Hz at 100 Hz), interpolated
-FACET_GAP_STEP_M = 2e-5
 L0_STEP = 1e-3
 
 
@@ -488,8 +487,9 @@ def _decimated_poses(base):
 def vertebra_sensitivities(base) -> dict[str, np.ndarray]:
     """d(load)/d(parameter) at the leave-one-out smoothed pose, (n, 6) per element parameter:
     stiffness scales per ligament and disc direction and of the facets (d/d ln k: exact, the
-    wrench is linear in them), a ligament's reference length (d/d ln l0) and the facet gap
-    (d/d gap [1/m]) by finite differences. Every VERTEBRA_DECIMATE-th sample, interpolated."""
+    wrench is linear in them) and a ligament's reference length (d/d ln l0, a forward
+    difference); the facet gap is re-evaluated instead (:func:`vertebra_gap_change`). Every
+    VERTEBRA_DECIMATE-th sample, interpolated."""
     seg, idx, n, poses = _decimated_poses(base)
 
     def load_all():
